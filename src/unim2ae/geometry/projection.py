@@ -1,0 +1,36 @@
+"""LiDAR -> image projection with a positive-depth mask.
+
+``lidar2img (..., 4, 4)`` maps homogeneous LiDAR points to ``(u*d, v*d, d, 1)``; with all
+augmentation folded in (see :mod:`unim2ae.geometry.augmentation`) the pixels land on the
+augmented image. Pixel ``(i, j)`` covers ``u in [i, i+1)``, ``v in [j, j+1)``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+MIN_DEPTH = 1e-5
+
+
+def project_points(xyz: torch.Tensor, lidar2img: torch.Tensor, min_depth: float = MIN_DEPTH):
+    """Project points into one or more cameras.
+
+    Args:
+        xyz: ``(..., P, 3)`` points in the LiDAR frame.
+        lidar2img: ``(..., 4, 4)``; leading dims broadcast against ``xyz``'s.
+    Returns:
+        uv ``(..., P, 2)`` pixels (fp32; meaningless where depth <= min_depth),
+        depth ``(..., P)``, front ``(..., P)`` bool = depth > min_depth.
+    """
+    m = lidar2img.to(device=xyz.device, dtype=torch.float32)
+    cam = xyz.float() @ m[..., :3, :3].transpose(-1, -2) + m[..., None, :3, 3]
+    depth = cam[..., 2]
+    front = depth > min_depth
+    uv = cam[..., :2] / depth.clamp(min=min_depth).unsqueeze(-1)
+    return uv, depth, front
+
+
+def in_image(uv: torch.Tensor, front: torch.Tensor, width: int, height: int) -> torch.Tensor:
+    """Mask of projections with positive depth inside ``[0, W) x [0, H)``. ``(..., P)`` bool."""
+    u, v = uv[..., 0], uv[..., 1]
+    return front & (u >= 0) & (u < width) & (v >= 0) & (v < height)

@@ -1,0 +1,45 @@
+"""Shared fixtures. The real nuScenes frame is read from ../shared (never copied into the project).
+
+``UNIM2AE_REAL_FRAME`` overrides its location; ``UNIM2AE_REQUIRE_REAL_FRAME=1`` (set by ``.ci/run``)
+turns a missing fixture into a failure instead of a skip.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_REAL_FRAME = REPO.parent / "shared" / "data" / "nuscenes-real-frame"
+
+
+def _real_frame_dir() -> Path:
+    return Path(os.environ.get("UNIM2AE_REAL_FRAME", DEFAULT_REAL_FRAME))
+
+
+@pytest.fixture(scope="session")
+def real_frame() -> Path:
+    """Path of the real-frame dataroot (v1.0-mini layout)."""
+    root = _real_frame_dir()
+    if not (root / "v1.0-mini").is_dir():
+        msg = f"real nuScenes frame not found at {root} (set UNIM2AE_REAL_FRAME)"
+        if os.environ.get("UNIM2AE_REQUIRE_REAL_FRAME") == "1":
+            pytest.fail(msg)
+        pytest.skip(msg)
+    return root
+
+
+@pytest.fixture(scope="session")
+def real_expected(real_frame: Path) -> dict:
+    """The facts in expected.json."""
+    return json.loads((real_frame / "expected.json").read_text())
+
+
+@pytest.fixture(autouse=True)
+def _deterministic():
+    torch.manual_seed(0)
+    yield
