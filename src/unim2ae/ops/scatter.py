@@ -1,0 +1,95 @@
+"""Per-voxel reductions of per-point values, and dense <-> sparse volume moves.
+
+Axis names: ``P`` points (or any rows), ``V`` voxels (groups), ``C`` channels, ``B`` batch,
+``X, Y, Z`` volume axes. ``index (P,)`` maps each row to its group in ``[0, V)``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def _check(values: torch.Tensor, index: torch.Tensor, num_groups: int) -> None:
+    if values.dim() != 2 or index.shape != values.shape[:1]:
+        raise ValueError(f"scatter: values must be (P, C) and index (P,), got {values.shape}, {index.shape}")
+    if index.numel() and (int(index.min()) < 0 or int(index.max()) >= num_groups):
+        raise ValueError(f"scatter: index outside [0, {num_groups})")
+
+
+# ---- fast paths ------------------------------------------------------------------------------------
+def scatter_max(values: torch.Tensor, index: torch.Tensor, num_groups: int) -> torch.Tensor:
+    """Max of the rows of each group. ``values (P, C)``, ``index (P,)`` -> ``(V, C)``; empty groups are 0.
+
+    Gradients go to the arg-max rows (shared evenly between exact ties).
+    """
+    _check(values, index, num_groups)
+    out = values.new_zeros(num_groups, values.shape[1])
+    idx = index.long()[:, None].expand_as(values)
+    return out.scatter_reduce(0, idx, values, reduce="amax", include_self=False)
+
+
+def scatter_mean(values: torch.Tensor, index: torch.Tensor, num_groups: int) -> torch.Tensor:
+    """Mean of the rows of each group. ``values (P, C)``, ``index (P,)`` -> ``(V, C)``; empty groups are 0."""
+    _check(values, index, num_groups)
+    idx = index.long()
+    total = values.new_zeros(num_groups, values.shape[1]).index_add(0, idx, values)
+    count = torch.bincount(idx, minlength=num_groups).clamp(min=1).to(values.dtype)
+    return total / count[:, None]
+
+
+# ---- references (one group at a time) --------------------------------------------------------------
+def scatter_max_reference(values: torch.Tensor, index: torch.Tensor, num_groups: int) -> torch.Tensor:
+    _check(values, index, num_groups)
+    rows = [
+        values[index == g].max(0).values if bool((index == g).any()) else values.new_zeros(values.shape[1])
+        for g in range(num_groups)
+    ]
+    return torch.stack(rows) if rows else values.new_zeros(0, values.shape[1])
+
+
+def scatter_mean_reference(values: torch.Tensor, index: torch.Tensor, num_groups: int) -> torch.Tensor:
+    _check(values, index, num_groups)
+    rows = [
+        values[index == g].mean(0) if bool((index == g).any()) else values.new_zeros(values.shape[1])
+        for g in range(num_groups)
+    ]
+    return torch.stack(rows) if rows else values.new_zeros(0, values.shape[1])
+
+
+# ---- sparse voxels <-> dense volume -----------------------------------------------------------------
+def _flat_xyz(coords_bzyx: torch.Tensor, grid_xyz: tuple[int, int, int]) -> torch.Tensor:
+    X, Y, Z = grid_xyz
+    b, z, y, x = coords_bzyx.long().unbind(-1)
+    if coords_bzyx.numel():
+        ok = (x >= 0) & (x < X) & (y >= 0) & (y < Y) & (z >= 0) & (z < Z) & (b >= 0)
+        if not bool(ok.all()):
+            raise ValueError(f"scatter_to_volume: voxel coordinates outside the grid {grid_xyz}")
+    return ((b * X + x) * Y + y) * Z + z
+
+
+def scatter_to_volume(
+    feats: torch.Tensor, coords_bzyx: torch.Tensor, grid_xyz: tuple[int, int, int], batch_size: int
+) -> torch.Tensor:
+    """Write voxel features into a zero dense volume.
+
+    Args:
+        feats: ``(V, C)``; coords_bzyx: ``(V, 4)`` int64, unique cells.
+        grid_xyz: ``(X, Y, Z)`` (e.g. ``VoxelGrid.grid_size``); batch_size: ``B``.
+
+    Returns:
+        ``[B, C, X, Y, Z]``, zeros where there is no voxel.
+    """
+    X, Y, Z = grid_xyz
+    C = feats.shape[1]
+    flat = _flat_xyz(coords_bzyx, grid_xyz)
+    if flat.numel() and int(coords_bzyx[:, 0].max()) >= batch_size:
+        raise ValueError(f"scatter_to_volume: batch index >= batch_size {batch_size}")
+    canvas = feats.new_zeros(batch_size * X * Y * Z, C).index_copy(0, flat, feats)
+    return canvas.view(batch_size, X, Y, Z, C).permute(0, 4, 1, 2, 3)
+
+
+def gather_from_volume(volume: torch.Tensor, coords_bzyx: torch.Tensor) -> torch.Tensor:
+    """Read a dense volume at voxel cells. ``volume [B, C, X, Y, Z]``, ``coords_bzyx (V, 4)`` -> ``(V, C)``."""
+    B, C, X, Y, Z = volume.shape
+    flat = _flat_xyz(coords_bzyx, (X, Y, Z))
+    return volume.permute(0, 2, 3, 4, 1).reshape(B * X * Y * Z, C)[flat]

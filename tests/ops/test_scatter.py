@@ -1,0 +1,63 @@
+"""Per-voxel max/mean vs loops (outputs and gradients), gradcheck, dense volume round trip."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from unim2ae.ops.scatter import (
+    gather_from_volume,
+    scatter_max,
+    scatter_max_reference,
+    scatter_mean,
+    scatter_mean_reference,
+    scatter_to_volume,
+)
+
+
+@pytest.mark.parametrize("fast,ref", [(scatter_max, scatter_max_reference), (scatter_mean, scatter_mean_reference)])
+def test_fast_matches_reference(fast, ref):
+    g = torch.Generator().manual_seed(0)
+    vals = torch.randn(200, 6, generator=g)
+    index = torch.randint(0, 40, (200,), generator=g)
+    index[index == 7] = 8  # group 7 empty -> zeros
+    outs = []
+    for fn in (fast, ref):
+        x = vals.clone().requires_grad_()
+        out = fn(x, index, 41)
+        (out * torch.linspace(-1, 1, out.numel()).view_as(out)).sum().backward()
+        outs.append((out.detach(), x.grad))
+    torch.testing.assert_close(outs[0][0], outs[1][0])
+    torch.testing.assert_close(outs[0][1], outs[1][1])
+    assert torch.equal(outs[0][0][7], torch.zeros(6)) and torch.equal(outs[0][0][40], torch.zeros(6))
+
+
+def test_gradcheck_float64():
+    g = torch.Generator().manual_seed(1)
+    vals = torch.randn(30, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    index = torch.randint(0, 6, (30,), generator=g)
+    assert torch.autograd.gradcheck(lambda v: scatter_max(v, index, 6), (vals,))
+    assert torch.autograd.gradcheck(lambda v: scatter_mean(v, index, 6), (vals,))
+
+
+def test_bad_index():
+    with pytest.raises(ValueError):
+        scatter_max(torch.zeros(3, 2), torch.tensor([0, 1, 5]), 3)
+
+
+def test_volume_round_trip_and_layout():
+    X, Y, Z = 5, 4, 2
+    cells = torch.randperm(2 * X * Y * Z)[:17]
+    x, y, z, b = cells % X, (cells // X) % Y, (cells // (X * Y)) % Z, cells // (X * Y * Z)
+    coords = torch.stack([b, z, y, x], 1)
+    feats = torch.randn(17, 3, requires_grad=True)
+    vol = scatter_to_volume(feats, coords, (X, Y, Z), batch_size=3)
+    assert vol.shape == (3, 3, X, Y, Z)
+    for i in range(17):
+        assert torch.equal(vol[b[i], :, x[i], y[i], z[i]], feats[i].detach())
+    assert int((vol.abs().sum(1) > 0).sum()) == 17  # zeros elsewhere
+    torch.testing.assert_close(gather_from_volume(vol, coords), feats)
+    gather_from_volume(vol, coords).sum().backward()
+    assert torch.equal(feats.grad, torch.ones(17, 3))
+    with pytest.raises(ValueError):
+        scatter_to_volume(feats, coords + torch.tensor([0, 0, 0, X]), (X, Y, Z), 3)
