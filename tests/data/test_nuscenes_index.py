@@ -1,0 +1,183 @@
+"""The nuScenes index against the real frame (expected.json), its cache and its sweep chain."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from unim2ae.data.dataset import count_in_image
+from unim2ae.data.errors import DataError
+from unim2ae.data.loading import load_points
+from unim2ae.data.nuscenes import CAMERAS, CLASSES, IGNORE_LABEL, NuScenesIndex, default_cache_dir
+from unim2ae.data.transforms import transform_xyz
+
+
+def test_index_loads_real_frame(real_index, real_expected):
+    assert len(real_index) == 1
+    k = real_index.keyframes[0]
+    assert k.token == real_expected["sample_token"]
+    assert k.scene_name == real_expected["scene_name"]
+    assert k.lidar_token == real_expected["lidar"]["sample_data_token"]
+    assert k.lidar_path.endswith(real_expected["lidar"]["filename"])
+    assert tuple(c.name for c in k.cameras) == CAMERAS
+    assert k.sweeps == ()  # the fixture has no sweeps
+    for cam in k.cameras:
+        exp = real_expected["cameras"][cam.name]
+        assert cam.path.endswith(exp["filename"])
+        assert (cam.width, cam.height) == (exp["width"], exp["height"])
+        assert cam.timestamp_us == exp["timestamp_us"]
+
+
+def test_official_splits(real_index, real_expected):
+    k = real_index.keyframes[0]
+    assert [x.token for x in real_index.select(real_expected["eval_split"])] == [k.token]
+    assert real_index.select("mini_val") == []
+    assert real_index.select("val") == []
+    assert [x.token for x in real_index.select(scenes=[k.scene_name])] == [k.token]
+    assert real_index.select("mini_train", scenes=["scene-0553"]) == []
+    with pytest.raises(KeyError, match="unknown split"):
+        real_index.select("trainval")
+
+
+def test_point_count(real_index, real_expected):
+    pts = load_points(real_index.keyframes[0].lidar_path)
+    assert pts.shape == (real_expected["lidar"]["num_points"], real_expected["lidar"]["num_features"])
+    assert pts.dtype == np.float32
+
+
+def test_calibration_matches_expected(real_index, real_expected):
+    k = real_index.keyframes[0]
+    np.testing.assert_allclose(k.lidar2ego, real_expected["lidar2ego"], atol=1e-5)
+    np.testing.assert_allclose(k.ego2global, real_expected["ego2global"], atol=1e-4)  # float32 of ~1e3 m
+    for cam in k.cameras:
+        exp = real_expected["cameras"][cam.name]
+        np.testing.assert_allclose(cam.lidar2cam, exp["lidar2cam"], atol=1e-5, err_msg=cam.name)
+        np.testing.assert_allclose(cam.intrinsics, exp["cam2img"], atol=1e-5, err_msg=cam.name)
+
+
+def test_points_in_image_per_camera(real_index, real_expected):
+    k = real_index.keyframes[0]
+    xyz = load_points(k.lidar_path)[:, :3]
+    for cam in k.cameras:
+        exp = real_expected["cameras"][cam.name]["points_in_image"]
+        assert count_in_image(xyz, cam.lidar2img, cam.width, cam.height) == exp, cam.name
+
+
+def test_boxes_match_expected(real_index, real_expected):
+    boxes = real_index.keyframes[0].boxes
+    assert len(boxes) == real_expected["num_boxes"]
+    assert sum(b.label >= 0 for b in boxes) == real_expected["num_boxes_detection_classes"]
+    for b, e in zip(boxes, real_expected["boxes"]):
+        assert b.token == e["sample_annotation_token"]
+        assert b.label == e["label"] and b.class_name == e["class_name"], b.token
+        assert b.category_name == e["category_name"]
+        assert (b.label == IGNORE_LABEL) == (b.class_name is None)
+        if b.class_name is not None:
+            assert CLASSES[b.label] == b.class_name
+        np.testing.assert_allclose(b.center, e["center_lidar"], atol=1e-6)
+        np.testing.assert_allclose(b.size_lwh, e["size_lwh"], atol=1e-9)
+        assert abs(np.angle(np.exp(1j * (b.yaw - e["yaw_lidar"])))) < 1e-6
+        assert (b.num_lidar_pts, b.num_radar_pts) == (e["num_lidar_pts"], e["num_radar_pts"])
+        # No neighbouring keyframes in the fixture: the devkit cannot compute a velocity (NaN), the
+        # dataset turns it into 0 as mmdet3d does. expected.json's values came from the full scene.
+        assert np.isnan(b.velocity).all()
+
+
+def test_cache_hit_roundtrip_and_invalidation(frame_copy, tmp_path, monkeypatch):
+    cache = tmp_path / "cache"
+    built = NuScenesIndex.build(frame_copy, "v1.0-mini", cache_dir=cache)
+    assert len(list(cache.glob("index-*.json"))) == 1
+
+    calls = []
+    real_from_devkit = NuScenesIndex.from_devkit.__func__
+
+    def counting(cls, *a, **kw):
+        calls.append(a)
+        return real_from_devkit(cls, *a, **kw)
+
+    monkeypatch.setattr(NuScenesIndex, "from_devkit", classmethod(counting))
+    cached = NuScenesIndex.build(frame_copy, "v1.0-mini", cache_dir=cache)
+    assert calls == []  # served from the cache
+    a, b = built.keyframes[0], cached.keyframes[0]
+    assert (a.token, a.lidar_path, len(a.boxes)) == (b.token, b.lidar_path, len(b.boxes))
+    for ca, cb in zip(a.cameras, b.cameras):
+        np.testing.assert_array_equal(ca.lidar2cam, cb.lidar2cam)
+        assert ca.path == cb.path
+    for ba, bb in zip(a.boxes, b.boxes):
+        np.testing.assert_array_equal(ba.center, bb.center)
+        assert ba.yaw == bb.yaw and ba.label == bb.label
+        np.testing.assert_array_equal(np.isnan(ba.velocity), np.isnan(bb.velocity))
+
+    # a changed table (same content, new mtime) invalidates the cache
+    table = frame_copy / "v1.0-mini" / "sample.json"
+    st = table.stat()
+    os.utime(table, ns=(st.st_atime_ns, st.st_mtime_ns + 5_000_000_000))
+    NuScenesIndex.build(frame_copy, "v1.0-mini", cache_dir=cache)
+    assert len(calls) == 1
+    # a different max_sweeps is a different cache entry
+    NuScenesIndex.build(frame_copy, "v1.0-mini", max_sweeps=3, cache_dir=cache)
+    assert len(calls) == 2 and len(list(cache.glob("index-*.json"))) == 2
+
+
+def test_corrupt_cache_is_rebuilt(frame_copy, tmp_path):
+    cache = tmp_path / "cache"
+    NuScenesIndex.build(frame_copy, "v1.0-mini", cache_dir=cache)
+    (f,) = cache.glob("index-*.json")
+    f.write_text("{not json")
+    assert len(NuScenesIndex.build(frame_copy, "v1.0-mini", cache_dir=cache)) == 1
+
+
+def test_default_cache_dir(real_frame, tmp_path, monkeypatch):
+    assert default_cache_dir(tmp_path) == tmp_path / ".unim2ae_cache"
+    if not os.access(real_frame, os.W_OK):  # the shared fixture is read-only
+        monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+        assert default_cache_dir(real_frame) == tmp_path / "xdg" / "unim2ae"
+
+
+def test_missing_version_folder_names_the_path(real_frame, tmp_path):
+    with pytest.raises(DataError) as e:
+        NuScenesIndex.build(real_frame, "v1.0-trainval", cache_dir=tmp_path)
+    assert str(Path(real_frame).resolve() / "v1.0-trainval") in str(e.value)
+    with pytest.raises(DataError, match="dataroot does not exist"):
+        NuScenesIndex.build(tmp_path / "nowhere", "v1.0-mini", cache_dir=tmp_path)
+
+
+def test_unloadable_tables_are_a_data_error(frame_copy, tmp_path):
+    (frame_copy / "v1.0-mini" / "sample.json").unlink()
+    with pytest.raises(DataError, match="nuscenes-devkit cannot load"):
+        NuScenesIndex.build(frame_copy, "v1.0-mini", cache_dir=tmp_path)
+
+
+def test_sweep_chain_maps_sweep_onto_key(frame_with_sweep, tmp_path):
+    root, expected, lag = frame_with_sweep
+    k = NuScenesIndex.build(root, "v1.0-mini", cache_dir=tmp_path).keyframes[0]
+    assert len(k.sweeps) == 1
+    (s,) = k.sweeps
+    assert s.time_lag == pytest.approx(lag, abs=1e-9)
+    np.testing.assert_allclose(s.sweep2lidar, expected, atol=1e-6)
+    key = load_points(k.lidar_path)
+    back = transform_xyz(load_points(s.path), s.sweep2lidar)
+    np.testing.assert_allclose(back[:, :3], key[:, :3], atol=2e-4)  # float32 storage of ~100 m
+    # max_sweeps=0 keeps none
+    assert NuScenesIndex.build(root, "v1.0-mini", max_sweeps=0, cache_dir=tmp_path).keyframes[0].sweeps == ()
+
+
+def test_sweep_ego_motion_matters(frame_with_sweep, tmp_path):
+    """Without the ego motion (sweep2lidar = identity) the sweep would not land on the key points."""
+    root, _, _ = frame_with_sweep
+    k = NuScenesIndex.build(root, "v1.0-mini", cache_dir=tmp_path).keyframes[0]
+    sweep = load_points(k.sweeps[0].path)
+    key = load_points(k.lidar_path)
+    assert np.abs(sweep[:, :3] - key[:, :3]).max() > 0.5
+
+
+def test_cache_file_is_plain_json(frame_copy, tmp_path):
+    NuScenesIndex.build(frame_copy, "v1.0-mini", cache_dir=tmp_path)
+    (f,) = tmp_path.glob("index-*.json")
+    d = json.loads(f.read_text())
+    assert d["version"] == "v1.0-mini" and len(d["keyframes"]) == 1
+    assert not Path(d["keyframes"][0]["lidar_path"]).is_absolute()  # relative to the dataroot
