@@ -1,0 +1,111 @@
+"""``TrainConfig``: everything about *how* pre-training runs (not what the model is).
+
+Numbers default to the official pre-training setup (reference §7): AdamW lr 2.5e-4 (the paper's
+text says 2.5e-5, docs/fidelity.md T1), betas (0.95, 0.99), weight decay 1e-3 on every parameter,
+cosine with a 1000-iteration linear warm-up from 0.1×, min ratio 1e-7, grad-norm clip 35, 200 epochs,
+2 samples per GPU (8 GPUs → global batch 16), checkpoints kept 5 deep.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Literal
+
+from unim2ae.config import ConfigError
+
+AmpMode = Literal["auto", "bf16", "fp16", "off"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How a pre-training run is driven.
+
+    Attributes:
+        epochs: run length in epochs (used when ``steps`` is 0).
+        steps: run length in optimizer steps; 0 means "derive from ``epochs``".
+        batch_size: samples per process per micro-batch (global batch = batch × world × accum).
+        accum_steps: micro-batches accumulated per optimizer step.
+        lr, weight_decay, betas, eps: AdamW.
+        exempt_norm_bias_embed: no weight decay for biases, norms, embeddings, tokens (official: off).
+        warmup_steps, warmup_ratio, min_lr_ratio: the schedule (:func:`unim2ae.train.schedule.lr_at`).
+        clip_grad_norm: max L2 norm of all gradients; 0 disables clipping (the norm is still logged).
+        amp: ``auto`` = bf16 on GPUs that support it, else fp16 with a GradScaler; fp32 on CPU.
+        loss_scale_init: initial GradScaler scale for fp16 (official: a static 32).
+        max_bad_steps: abort after this many non-finite steps in a row (each one is skipped).
+        ckpt_interval: optimizer steps between checkpoints (one is always written at the end).
+        keep_last: checkpoints kept on disk (older ones are deleted).
+        log_interval: optimizer steps between JSONL/TensorBoard records.
+        num_workers, pin_memory, persistent_workers, prefetch_factor: the DataLoader.
+        shuffle: shuffle the data each epoch (deterministic permutation from ``seed`` and the epoch).
+        seed: seeds the model RNG (per rank), the data order and the per-sample augmentation.
+        device: ``auto`` (CUDA when available), ``cpu``, ``cuda``.
+        find_unused_parameters: passed to DDP.
+        progress: show a progress bar (rank 0 only).
+    """
+
+    epochs: int = 200
+    steps: int = 0
+    batch_size: int = 2
+    accum_steps: int = 1
+    lr: float = 2.5e-4
+    weight_decay: float = 1e-3
+    betas: tuple[float, float] = (0.95, 0.99)
+    eps: float = 1e-8
+    exempt_norm_bias_embed: bool = False
+    warmup_steps: int = 1000
+    warmup_ratio: float = 0.1
+    min_lr_ratio: float = 1e-7
+    clip_grad_norm: float = 35.0
+    amp: AmpMode = "auto"
+    loss_scale_init: float = 32.0
+    max_bad_steps: int = 5
+    ckpt_interval: int = 1000
+    keep_last: int = 5
+    log_interval: int = 50
+    num_workers: int = 4
+    pin_memory: bool = True
+    persistent_workers: bool = True
+    prefetch_factor: int = 2
+    shuffle: bool = True
+    seed: int = 0
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    find_unused_parameters: bool = False
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        positive = ("epochs", "batch_size", "accum_steps", "ckpt_interval", "keep_last", "log_interval",
+                    "max_bad_steps", "prefetch_factor")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ConfigError(f"train.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("steps", "warmup_steps", "num_workers", "clip_grad_norm", "weight_decay"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"train.{name} must be >= 0, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ConfigError(f"train.lr must be > 0, got {self.lr}")
+        if not (0.0 <= self.warmup_ratio <= 1.0 and 0.0 <= self.min_lr_ratio <= 1.0):
+            raise ConfigError("train.warmup_ratio and train.min_lr_ratio must lie in [0, 1]")
+
+
+def train_preset(name: str) -> TrainConfig:
+    """``paper``: the official schedule. ``tiny``: a few-minute CPU run that visibly learns."""
+    if name == "paper":
+        return TrainConfig()
+    if name == "tiny":
+        return TrainConfig(
+            epochs=30, batch_size=2, lr=1e-3, warmup_steps=10, ckpt_interval=50, keep_last=2,
+            log_interval=1, num_workers=0, pin_memory=False, persistent_workers=False, device="cpu",
+        )
+    raise ConfigError(f"unknown preset {name!r}; known: ['paper', 'tiny']")
+
+
+def with_length(cfg: TrainConfig, *, epochs: int | None = None, steps: int | None = None) -> TrainConfig:
+    """Return ``cfg`` with the run length set by epochs or by steps (not both)."""
+    if epochs is not None and steps is not None:
+        raise ConfigError("give --epochs or --steps, not both")
+    if epochs is not None:
+        return dataclasses.replace(cfg, epochs=epochs, steps=0)
+    if steps is not None:
+        return dataclasses.replace(cfg, steps=steps)
+    return cfg

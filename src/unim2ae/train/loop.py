@@ -1,0 +1,326 @@
+"""The pre-training loop: model-agnostic, resumable, DDP-aware.
+
+Any ``nn.Module`` whose ``forward(batch)`` returns an object with ``.loss`` (scalar tensor) and
+``.terms`` (name → scalar tensor) trains here. One optimizer step, top to bottom::
+
+    lr = lr_at(step)                                 # pure function of the step
+    for each of accum_steps micro-batches:           # DDP syncs gradients only on the last one
+        with autocast:  out = model(batch)           # the one autocast context
+        scaler.scale(out.loss / accum).backward()
+    unscale; grad_norm = clip(35)
+    if loss or grad_norm is not finite on any rank:  # NaN/inf guard
+        skip the update, log it; abort after max_bad_steps in a row
+    else:  scaler.step(optimizer); scaler.update()
+    log (rank 0);  checkpoint every ckpt_interval steps and at the end
+
+A skipped step still counts (its data was consumed), so the schedule and the data order stay on the
+same grid whether or not a step was skipped, and a resumed run replays exactly.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Dataset
+
+from unim2ae.data.batch import collate
+from unim2ae.train import checkpoint as ckpt
+from unim2ae.train.config import TrainConfig
+from unim2ae.train.distributed import (
+    DistInfo,
+    ResumableSampler,
+    SeededSamples,
+    all_reduce_mean,
+    barrier,
+    derive_seed,
+    gather_objects,
+    get_rng_state,
+    init_distributed,
+    seed_everything,
+    set_rng_state,
+    shutdown_distributed,
+)
+from unim2ae.train.fault_injection import maybe_pause
+from unim2ae.train.logging import RunLogger
+from unim2ae.train.optim import build_adamw
+from unim2ae.train.schedule import lr_at, set_lr
+
+STATE_FORMAT = 1
+
+
+class NonFiniteLossError(RuntimeError):
+    """Too many consecutive steps had a non-finite loss or gradient norm."""
+
+
+@dataclass
+class TrainState:
+    """Position of a run: optimizer steps done, epoch, steps done inside it, bad steps in a row."""
+
+    step: int = 0
+    epoch: int = 0
+    step_in_epoch: int = 0
+    bad_in_row: int = 0
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What :func:`pretrain` returns (rank 0 has the history; other ranks get the same steps)."""
+
+    steps: int
+    history: list[dict] = field(default_factory=list)
+    checkpoint: Path | None = None
+
+
+@dataclass(frozen=True)
+class Amp:
+    """Resolved mixed precision: autocast dtype (None = fp32) and whether a GradScaler runs."""
+
+    dtype: torch.dtype | None
+    scaler: bool
+
+    @property
+    def name(self) -> str:
+        return {None: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}[self.dtype]
+
+
+def resolve_amp(mode: str, device: torch.device) -> Amp:
+    """``auto``: bf16 on a GPU that supports it, fp16 + GradScaler on one that does not, fp32 on CPU."""
+    if mode == "off" or (mode == "auto" and device.type != "cuda"):
+        return Amp(None, False)
+    if mode == "bf16" or (mode == "auto" and torch.cuda.is_bf16_supported()):
+        return Amp(torch.bfloat16, False)
+    return Amp(torch.float16, True)
+
+
+def total_steps_of(cfg: TrainConfig, steps_per_epoch: int) -> int:
+    """Optimizer steps of the run: ``cfg.steps`` if set, else ``epochs × steps_per_epoch``."""
+    return cfg.steps if cfg.steps > 0 else cfg.epochs * steps_per_epoch
+
+
+def _terms_of(out) -> dict[str, torch.Tensor]:
+    terms = getattr(out, "terms", None) or {}
+    return {k: terms[k].detach().float().reshape(()) for k in sorted(terms)}
+
+
+class _Trainer:
+    """Holds the objects of one run; :meth:`run` is the loop."""
+
+    def __init__(self, model: nn.Module, dataset: Dataset, cfg: TrainConfig, run_dir: Path,
+                 config_yaml: str, collate_fn: Callable, info: DistInfo) -> None:
+        self.cfg, self.run_dir, self.config_yaml, self.info = cfg, run_dir, config_yaml, info
+        self.device = info.device
+        self.model = model.to(self.device)
+        self.optimizer = build_adamw(model, cfg.lr, cfg.weight_decay, cfg.betas, cfg.eps,
+                                     cfg.exempt_norm_bias_embed)
+        self.amp = resolve_amp(cfg.amp, self.device)
+        self.scaler = torch.amp.GradScaler(self.device.type, init_scale=cfg.loss_scale_init,
+                                           enabled=self.amp.scaler)
+        self.sampler = ResumableSampler(len(dataset), cfg.batch_size, info.world_size, info.rank,
+                                        cfg.accum_steps, cfg.shuffle, cfg.seed)
+        self.total_steps = total_steps_of(cfg, self.sampler.steps_per_epoch)
+        workers = cfg.num_workers
+        self.loader = DataLoader(
+            SeededSamples(dataset, cfg.seed), batch_size=cfg.batch_size, sampler=self.sampler,
+            num_workers=workers, collate_fn=collate_fn, drop_last=True,
+            pin_memory=cfg.pin_memory and self.device.type == "cuda",
+            persistent_workers=cfg.persistent_workers and workers > 0,
+            prefetch_factor=cfg.prefetch_factor if workers > 0 else None,
+            # its own generator: each iter() draws a base seed, which must not advance the model's RNG
+            generator=torch.Generator().manual_seed(cfg.seed),
+        )
+        self.params = [p for p in model.parameters() if p.requires_grad]
+        self.state = TrainState()
+        self.ddp = None
+        if info.distributed:
+            self.ddp = DistributedDataParallel(
+                model, device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                find_unused_parameters=cfg.find_unused_parameters)
+
+    # ------------------------------------------------------------------------------ checkpoints
+    def save(self) -> Path | None:
+        rngs = gather_objects(get_rng_state(), self.info)  # every rank's RNG, in rank order
+        path = None
+        if self.info.is_main:
+            state = {
+                "format": STATE_FORMAT,
+                "step": self.state.step,
+                "epoch": self.state.epoch,
+                "step_in_epoch": self.state.step_in_epoch,
+                "bad_in_row": self.state.bad_in_row,
+                "total_steps": self.total_steps,
+                "world_size": self.info.world_size,
+                "optimizer": self.optimizer.state_dict(),
+                "scaler": self.scaler.state_dict(),
+                "rng": rngs,
+            }
+            path = ckpt.save_checkpoint(self.run_dir / "checkpoints", self.state.step,
+                                        ckpt.state_dict_for_saving(self.model), state,
+                                        self.config_yaml, self.cfg.keep_last)
+        barrier(self.info)
+        return path
+
+    def restore(self, path: Path) -> None:
+        c = ckpt.load_checkpoint(path)
+        s = c.state
+        if s.get("format") != STATE_FORMAT:
+            raise ckpt.CheckpointError(f"{c.path}: training state format {s.get('format')!r}")
+        if s["world_size"] != self.info.world_size:
+            raise ckpt.CheckpointError(
+                f"{c.path}: written by {s['world_size']} processes, resumed with {self.info.world_size}; "
+                "exact resume needs the same world size")
+        ckpt.load_weights(self.model, c.weights, c.path)
+        self.optimizer.load_state_dict(s["optimizer"])
+        self.scaler.load_state_dict(s["scaler"])
+        set_rng_state(s["rng"][self.info.rank])
+        self.state = TrainState(step=s["step"], epoch=s["epoch"], step_in_epoch=s["step_in_epoch"],
+                                bad_in_row=s["bad_in_row"])
+
+    # ------------------------------------------------------------------------------------ step
+    def step(self, batches: Iterator) -> dict:
+        cfg, st = self.cfg, self.state
+        lr = lr_at(st.step, base_lr=cfg.lr, total_steps=self.total_steps, warmup_steps=cfg.warmup_steps,
+                   warmup_ratio=cfg.warmup_ratio, min_lr_ratio=cfg.min_lr_ratio)
+        set_lr(self.optimizer, lr)
+        self.optimizer.zero_grad(set_to_none=True)
+        net = self.ddp if self.ddp is not None else self.model
+        loss_sum, terms_sum, data_s = torch.zeros((), device=self.device), {}, 0.0
+        t0 = time.perf_counter()
+        for k in range(cfg.accum_steps):
+            td = time.perf_counter()
+            batch = next(batches).to(self.device, non_blocking=True)
+            data_s += time.perf_counter() - td
+            last = k == cfg.accum_steps - 1
+            sync = contextlib.nullcontext() if (self.ddp is None or last) else self.ddp.no_sync()
+            with sync:
+                with torch.autocast(self.device.type, dtype=self.amp.dtype or torch.float32,
+                                    enabled=self.amp.dtype is not None):
+                    out = net(batch)
+                loss = out.loss.float()
+                self.scaler.scale(loss / cfg.accum_steps).backward()
+            loss_sum = loss_sum + loss.detach()
+            for name, v in _terms_of(out).items():
+                terms_sum[name] = terms_sum.get(name, 0.0) + v
+        maybe_pause("step", st.step + 1)
+        self.scaler.unscale_(self.optimizer)
+        max_norm = cfg.clip_grad_norm if cfg.clip_grad_norm > 0 else math.inf
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, max_norm).float()
+        names = list(terms_sum)
+        stats = torch.stack([loss_sum, *[terms_sum[n] for n in names]]).to(self.device) / cfg.accum_steps
+        stats = all_reduce_mean(stats, self.info).tolist()
+        loss_value, gn = stats[0], float(grad_norm)
+        bad = not (math.isfinite(loss_value) and math.isfinite(gn))
+        scale = float(self.scaler.get_scale()) if self.amp.scaler else 1.0
+        if bad:
+            self.optimizer.zero_grad(set_to_none=True)
+            if self.amp.scaler:
+                self.scaler.update()  # lowers the scale after an fp16 overflow
+            st.bad_in_row += 1
+        else:
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+            st.bad_in_row = 0
+        dt = time.perf_counter() - t0
+        samples = cfg.batch_size * cfg.accum_steps * self.info.world_size
+        record = {"step": st.step + 1, "epoch": st.epoch, "lr": lr, "loss": loss_value, "grad_norm": gn,
+                  **{f"terms/{n}": v for n, v in zip(names, stats[1:])},
+                  "samples_per_s": samples / dt if dt > 0 else float("nan"), "step_s": dt,
+                  "data_s": data_s, "skipped": bad}
+        if self.amp.scaler:
+            record["loss_scale"] = scale
+        return record
+
+    # ------------------------------------------------------------------------------------- run
+    def run(self, stop_at: int | None, logger: RunLogger) -> TrainResult:
+        cfg, st = self.cfg, self.state
+        end = self.total_steps if stop_at is None else min(stop_at, self.total_steps)
+        history: list[dict] = []
+        last_ckpt = None
+        if st.step == 0 and self.info.is_main:
+            logger.event("start", total_steps=self.total_steps, steps_per_epoch=self.sampler.steps_per_epoch,
+                         world_size=self.info.world_size, amp=self.amp.name, device=str(self.device))
+        self.model.train()
+        while st.step < end:
+            if st.step_in_epoch >= self.sampler.steps_per_epoch:
+                st.epoch, st.step_in_epoch = st.epoch + 1, 0
+            self.sampler.set_position(st.epoch, st.step_in_epoch)
+            batches = iter(self.loader)
+            while st.step < end and st.step_in_epoch < self.sampler.steps_per_epoch:
+                record = self.step(batches)
+                st.step += 1
+                st.step_in_epoch += 1
+                write = record["skipped"] or st.step % cfg.log_interval == 0 or st.step == end
+                logger.log_step(record, write)
+                if write:
+                    history.append(record)
+                if record["skipped"]:
+                    logger.event("skipped_step", step=st.step, loss=record["loss"], grad_norm=record["grad_norm"],
+                                 in_a_row=st.bad_in_row)
+                    if st.bad_in_row >= cfg.max_bad_steps:
+                        logger.event("abort", step=st.step, reason=f"{st.bad_in_row} non-finite steps in a row")
+                        raise NonFiniteLossError(
+                            f"step {st.step}: {st.bad_in_row} consecutive steps with a non-finite loss or "
+                            f"gradient norm (loss={record['loss']}, grad_norm={record['grad_norm']}); "
+                            f"the last good checkpoint is under {self.run_dir / 'checkpoints'}")
+                if st.step % cfg.ckpt_interval == 0 or st.step == end:
+                    last_ckpt = self.save()
+                    logger.event("checkpoint", step=st.step, path=str(last_ckpt))
+            del batches
+        if st.step >= self.total_steps:
+            logger.event("done", step=st.step)
+        return TrainResult(steps=st.step, history=history, checkpoint=last_ckpt)
+
+
+def pretrain(
+    model: nn.Module,
+    dataset: Dataset,
+    cfg: TrainConfig,
+    run_dir: str | Path,
+    *,
+    config_yaml: str = "",
+    collate_fn: Callable = collate,
+    resume: bool = False,
+    stop_at: int | None = None,
+    dist_info: DistInfo | None = None,
+) -> TrainResult:
+    """Train ``model`` on ``dataset`` as ``cfg`` says; checkpoints and metrics go to ``run_dir``.
+
+    Args:
+        model: returns ``.loss`` and ``.terms`` from ``forward(batch)``; built fresh (resume loads into it).
+        dataset: ``dataset[i]`` → one sample for ``collate_fn``.
+        cfg: the training settings.
+        run_dir: the run directory (``checkpoints/``, ``metrics.jsonl``, ``tb/``).
+        config_yaml: the resolved run config, stored in every checkpoint.
+        resume: continue from the newest checkpoint in ``run_dir`` (error if there is none).
+        stop_at: stop (with a checkpoint) after this many steps — the schedule still spans the whole run.
+        dist_info: where this process sits; default: read the torchrun environment.
+    """
+    run_dir = Path(run_dir)
+    own_dist = dist_info is None
+    info = dist_info if dist_info is not None else init_distributed(cfg.device)
+    try:
+        seed_everything(derive_seed(cfg.seed, info.rank, 0x0DE1))
+        trainer = _Trainer(model, dataset, cfg, run_dir, config_yaml, collate_fn, info)
+        if resume:
+            latest = ckpt.latest_checkpoint(run_dir / "checkpoints")
+            if latest is None:
+                raise ckpt.CheckpointError(f"{run_dir}: --resume but no checkpoint under {run_dir / 'checkpoints'}")
+            trainer.restore(latest)
+        logger = RunLogger(run_dir, trainer.total_steps, trainer.state.step, enabled=info.is_main,
+                           progress=cfg.progress)
+        try:
+            if resume and info.is_main:
+                logger.event("resume", step=trainer.state.step, path=str(latest))
+            return trainer.run(stop_at, logger)
+        finally:
+            logger.close()
+    finally:
+        if own_dist:
+            shutdown_distributed(info)

@@ -1,0 +1,126 @@
+"""The pre-training loop on a test-only model: exact resume, accumulation, NaN guard, learning."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from toy_pretrain import ToyDataset, ToyPretrainModel, toy_config
+
+from unim2ae.train.checkpoint import list_checkpoints, load_checkpoint
+from unim2ae.train.logging import read_metrics
+from unim2ae.train.loop import NonFiniteLossError, pretrain
+
+
+def _losses(result):
+    return [r["loss"] for r in result.history]
+
+
+def _model(**kw):
+    torch.manual_seed(123)  # the same init in every run
+    return ToyPretrainModel(**kw)
+
+
+def _run(tmp_path, name, model=None, dataset=None, **kw):
+    stop_at = kw.pop("stop_at", None)
+    resume = kw.pop("resume", False)
+    model = model or _model()
+    return pretrain(model, dataset or ToyDataset(), toy_config(**kw), tmp_path / name, config_yaml="toy: 1\n",
+                    stop_at=stop_at, resume=resume), model
+
+
+def test_resume_is_bit_exact(tmp_path):
+    full, m_full = _run(tmp_path, "full", steps=6)
+    first, _ = _run(tmp_path, "split", steps=6, stop_at=3)
+    assert [r["step"] for r in first.history] == [1, 2, 3]
+    second, m_split = _run(tmp_path, "split", steps=6, resume=True)
+    assert [r["step"] for r in second.history] == [4, 5, 6]
+    assert _losses(full) == _losses(first) + _losses(second)  # bit-exact, RNG and data order included
+    for (k, a), b in zip(m_full.state_dict().items(), m_split.state_dict().values()):
+        assert torch.equal(a, b), k
+    # the metrics file reads as one uninterrupted run
+    recs = [r for r in read_metrics(tmp_path / "split") if "loss" in r]
+    assert [r["step"] for r in recs] == [1, 2, 3, 4, 5, 6]
+
+
+def test_resume_crosses_an_epoch_boundary(tmp_path):
+    # 10 samples, batch 2 → 5 steps per epoch; stop inside epoch 1 after crossing the boundary
+    full, _ = _run(tmp_path, "full", dataset=ToyDataset(n=10), steps=8)
+    a, _ = _run(tmp_path, "split", dataset=ToyDataset(n=10), steps=8, stop_at=6)
+    b, _ = _run(tmp_path, "split", dataset=ToyDataset(n=10), steps=8, resume=True)
+    assert _losses(full) == _losses(a) + _losses(b)
+    assert [r["epoch"] for r in full.history] == [0] * 5 + [1] * 3
+
+
+def test_workers_do_not_change_the_run(tmp_path):
+    a, _ = _run(tmp_path, "w0", steps=3, num_workers=0)
+    b, _ = _run(tmp_path, "w2", steps=3, num_workers=2)
+    assert _losses(a) == _losses(b)
+
+
+def test_accumulation_equals_a_bigger_batch(tmp_path):
+    det = dict(mask_ratio=0.0, dropout=0.0)
+    big, _ = _run(tmp_path, "big", model=_model(**det), steps=4, batch_size=4)
+    acc, _ = _run(tmp_path, "acc", model=_model(**det), steps=4, batch_size=2, accum_steps=2)
+    for x, y in zip(_losses(big), _losses(acc)):
+        assert x == pytest.approx(y, rel=1e-5, abs=1e-6)
+
+
+def test_nan_guard_skips_and_logs(tmp_path):
+    model = _model(nan_calls=(2, 4))
+    result, model = _run(tmp_path, "nan", model=model, steps=6)
+    skipped = [r["step"] for r in result.history if r["skipped"]]
+    assert skipped == [2, 4]
+    assert all(math.isfinite(r["loss"]) for r in result.history if not r["skipped"])
+    events = [r for r in read_metrics(tmp_path / "nan") if r.get("event") == "skipped_step"]
+    assert [e["step"] for e in events] == [2, 4]
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+
+
+def test_nan_guard_skipped_step_leaves_weights_untouched(tmp_path):
+    _, m1 = _run(tmp_path, "a", model=_model(), steps=1)
+    _, m2 = _run(tmp_path, "b", model=_model(nan_calls=(2,)), steps=2)
+    for a, b in zip(m1.state_dict().values(), m2.state_dict().values()):
+        assert torch.equal(a, b)
+
+
+def test_nan_guard_aborts_after_several_in_a_row(tmp_path):
+    model = _model(nan_calls=(2, 3, 4))
+    with pytest.raises(NonFiniteLossError, match="3 consecutive"):
+        _run(tmp_path, "abort", model=model, steps=6, max_bad_steps=3, ckpt_interval=1)
+    events = [r.get("event") for r in read_metrics(tmp_path / "abort")]
+    assert "abort" in events
+    # the last checkpoint is the last good step's, not a NaN one
+    ck = load_checkpoint(tmp_path / "abort")
+    assert ck.step == 3 and all(torch.isfinite(v).all() for v in ck.weights.values())
+
+
+def test_loss_goes_down_and_checkpoints_are_pruned(tmp_path):
+    det = dict(mask_ratio=0.0, dropout=0.0)
+    result, _ = _run(tmp_path, "learn", model=_model(**det), steps=30, ckpt_interval=5, keep_last=2,
+                     lr=3e-2)
+    losses = _losses(result)
+    assert sum(losses[-5:]) / 5 < 0.7 * sum(losses[:5]) / 5
+    assert [p.name for p in list_checkpoints(tmp_path / "learn" / "checkpoints")] == ["step_00000025",
+                                                                                     "step_00000030"]
+    rec = result.history[-1]
+    assert rec["samples_per_s"] > 0 and rec["lr"] > 0 and rec["grad_norm"] >= 0
+
+
+def test_grad_clip_clips_the_gradient_the_optimizer_sees(tmp_path):
+    result, m = _run(tmp_path, "clip", steps=1, clip_grad_norm=1e-3)
+    # the last step's gradients stay on the parameters: clipped to the max norm; the log has the raw norm
+    clipped = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in m.parameters()]))
+    assert clipped == pytest.approx(1e-3, rel=1e-3)
+    assert result.history[0]["grad_norm"] > 1e-2
+    result, m = _run(tmp_path, "noclip", steps=1, clip_grad_norm=0.0)
+    raw = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in m.parameters()]))
+    assert float(raw) == pytest.approx(result.history[0]["grad_norm"], rel=1e-5)
+
+
+def test_resume_without_checkpoint_is_an_error(tmp_path):
+    from unim2ae.train.checkpoint import CheckpointError
+
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        _run(tmp_path, "none", resume=True)
