@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from toy_pretrain import ToyDataset, ToyPretrainModel, toy_config
+from toy_pretrain import ToyDataset, build_toy_model, toy_config
 
 from unim2ae.train.checkpoint import list_checkpoints, load_checkpoint
 from unim2ae.train.logging import read_metrics
@@ -18,8 +18,7 @@ def _losses(result):
 
 
 def _model(**kw):
-    torch.manual_seed(123)  # the same init in every run
-    return ToyPretrainModel(**kw)
+    return build_toy_model(**kw)  # the same init in every run
 
 
 def _run(tmp_path, name, model=None, dataset=None, **kw):

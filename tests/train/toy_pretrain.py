@@ -95,7 +95,6 @@ class ToyPretrainModel(nn.Module):
 
 
 def main(argv: list[str] | None = None) -> int:
-    from unim2ae.train.config import TrainConfig
     from unim2ae.train.loop import pretrain
 
     p = argparse.ArgumentParser()
@@ -111,15 +110,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--history", default="", help="write rank 0's history here as JSON")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
-    cfg = TrainConfig(steps=a.steps, batch_size=a.batch_size, accum_steps=a.accum, lr=1e-2, warmup_steps=2,
-                      ckpt_interval=a.ckpt_interval, keep_last=3, log_interval=1, num_workers=a.workers,
-                      device="cpu", progress=False)
-    model = ToyPretrainModel(mask_ratio=a.mask_ratio, dropout=a.dropout)
+    cfg = toy_config(steps=a.steps, batch_size=a.batch_size, accum_steps=a.accum, ckpt_interval=a.ckpt_interval,
+                     num_workers=a.workers)
+    model = build_toy_model(mask_ratio=a.mask_ratio, dropout=a.dropout)
     result = pretrain(model, ToyDataset(), cfg, a.out, config_yaml="toy: true\n", resume=a.resume)
     if a.history:
         with open(a.history, "w") as f:
             json.dump(result.history, f)
     return 0
+
+
+def build_toy_model(**kw) -> ToyPretrainModel:
+    """The toy model with a fixed initialisation (seed 123)."""
+    torch.manual_seed(123)
+    return ToyPretrainModel(**kw)
 
 
 def toy_config(**kw):

@@ -1,0 +1,44 @@
+"""metrics.jsonl: torn last line tolerated, resume truncation, non-finite values stay readable."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from unim2ae.train.logging import RunLogger, read_metrics
+
+
+def _rec(step, loss=1.0):
+    return {"step": step, "loss": loss, "lr": 1e-3, "samples_per_s": 2.0}
+
+
+def test_resume_drops_records_after_the_checkpoint(tmp_path):
+    log = RunLogger(tmp_path, total_steps=10, progress=False)
+    for s in range(1, 6):
+        log.log_step(_rec(s), write=True)
+    log.event("skipped_step", step=5)
+    log.log_step(_rec(6, float("nan")), write=True)
+    log.close()
+    recs = read_metrics(tmp_path)
+    assert recs[-1]["loss"] == "nan" and all("eta_s" in r for r in recs if "loss" in r)
+    log = RunLogger(tmp_path, total_steps=10, start_step=3, progress=False)
+    log.log_step(_rec(4, 2.0), write=True)
+    log.close()
+    assert [(r["step"], r["loss"]) for r in read_metrics(tmp_path)] == [(1, 1.0), (2, 1.0), (3, 1.0), (4, 2.0)]
+
+
+def test_torn_last_line_is_ignored_but_a_torn_middle_is_an_error(tmp_path):
+    f = tmp_path / "metrics.jsonl"
+    f.write_text(json.dumps(_rec(1)) + "\n" + '{"step": 2, "lo')
+    assert [r["step"] for r in read_metrics(f)] == [1]
+    f.write_text('{"st\n' + json.dumps(_rec(1)) + "\n")
+    with pytest.raises(ValueError, match="metrics.jsonl:1"):
+        read_metrics(f)
+
+
+def test_other_ranks_write_nothing(tmp_path):
+    log = RunLogger(tmp_path / "r1", total_steps=3, enabled=False)
+    log.log_step(_rec(1), write=True)
+    log.close()
+    assert not (tmp_path / "r1").exists()
