@@ -221,9 +221,11 @@ class ResumableSampler(Sampler):
 class SeededSamples(Dataset):
     """``wrapped[(epoch, i)] = dataset[i]`` computed under global RNGs seeded by ``(seed, epoch, i)``.
 
-    The caller's RNG states are restored afterwards, so with ``num_workers=0`` the model's random
-    stream is untouched. A dataset that draws its augmentation from ``torch``/``numpy``/``random``
-    global RNGs thus becomes a pure function of ``(seed, epoch, i)``.
+    A dataset with ``set_epoch(epoch)`` gets it called first (it runs in the worker that loads the
+    sample, so persistent workers see the right epoch). The caller's RNG states are restored
+    afterwards, so with ``num_workers=0`` the model's random stream is untouched. A dataset that draws
+    its augmentation from ``torch``/``numpy``/``random`` global RNGs thus becomes a pure function of
+    ``(seed, epoch, i)``.
     """
 
     def __init__(self, dataset: Dataset, seed: int) -> None:
@@ -242,6 +244,8 @@ class SeededSamples(Dataset):
             torch.default_generator.manual_seed(seed)
             np.random.seed(seed % (1 << 32))
             random.seed(seed)
+            if hasattr(self.dataset, "set_epoch"):  # datasets with their own (seed, epoch, index) RNG
+                self.dataset.set_epoch(epoch)
             return self.dataset[index]
         finally:
             torch.set_rng_state(saved[0])
