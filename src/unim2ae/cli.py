@@ -12,6 +12,7 @@ import sys
 
 # command name -> module under unim2ae.commands (keep sorted)
 COMMANDS: dict[str, str] = {
+    "check-data": "check_data",
     "demo": "demo",
 }
 
