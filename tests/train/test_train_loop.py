@@ -123,3 +123,30 @@ def test_resume_without_checkpoint_is_an_error(tmp_path):
 
     with pytest.raises(CheckpointError, match="no checkpoint"):
         _run(tmp_path, "none", resume=True)
+
+
+class _SelfTerminating(torch.nn.Module):
+    """Wraps the toy; sends itself SIGTERM during forward call ``at``."""
+
+    def __init__(self, at: int):
+        super().__init__()
+        self.toy, self.at, self.calls = build_toy_model(), at, 0
+
+    def forward(self, batch):
+        self.calls += 1
+        if self.calls == self.at:
+            import os
+            import signal
+
+            os.kill(os.getpid(), signal.SIGTERM)
+        return self.toy(batch)
+
+
+def test_sigterm_checkpoints_after_the_step_and_resumes_exactly(tmp_path):
+    full, _ = _run(tmp_path, "full", steps=5)
+    cut = pretrain(_SelfTerminating(at=2), ToyDataset(), toy_config(steps=5, ckpt_interval=10), tmp_path / "cut")
+    assert cut.interrupted and cut.steps == 2 and cut.checkpoint.name == "step_00000002"
+    rest = pretrain(_SelfTerminating(at=0), ToyDataset(), toy_config(steps=5, ckpt_interval=10), tmp_path / "cut",
+                    resume=True)
+    assert not rest.interrupted
+    assert _losses(full) == _losses(cut) + _losses(rest)

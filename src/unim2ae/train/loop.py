@@ -11,7 +11,7 @@ Any ``nn.Module`` whose ``forward(batch)`` returns an object with ``.loss`` (sca
     if loss or grad_norm is not finite on any rank:  # NaN/inf guard
         skip the update, log it; abort after max_bad_steps in a row
     else:  scaler.step(optimizer); scaler.update()
-    log (rank 0);  checkpoint every ckpt_interval steps and at the end
+    log (rank 0);  checkpoint every ckpt_interval steps, at the end, and after a SIGTERM/SIGINT
 
 A skipped step still counts (its data was consumed), so the schedule and the data order stay on the
 same grid whether or not a step was skipped, and a resumed run replays exactly.
@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import contextlib
 import math
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -77,6 +79,7 @@ class TrainResult:
     steps: int
     history: list[dict] = field(default_factory=list)
     checkpoint: Path | None = None
+    interrupted: bool = False
 
 
 @dataclass(frozen=True)
@@ -138,6 +141,8 @@ class _Trainer:
         )
         self.params = [p for p in model.parameters() if p.requires_grad]
         self.state = TrainState()
+        self.stop_requested = False  # set by the SIGTERM/SIGINT handler
+        self.stop_agreed = False
         self.ddp = None
         if info.distributed:
             self.ddp = DistributedDataParallel(
@@ -213,8 +218,10 @@ class _Trainer:
         max_norm = cfg.clip_grad_norm if cfg.clip_grad_norm > 0 else math.inf
         grad_norm = torch.nn.utils.clip_grad_norm_(self.params, max_norm).float()
         names = list(terms_sum)
-        stats = torch.stack([loss_sum, *[terms_sum[n] for n in names]]).to(self.device) / cfg.accum_steps
-        stats = all_reduce_mean(stats, self.info).tolist()
+        stop = torch.tensor(float(self.stop_requested), device=self.device)
+        stats = torch.stack([loss_sum / cfg.accum_steps, *[terms_sum[n] / cfg.accum_steps for n in names], stop])
+        stats = all_reduce_mean(stats.to(self.device), self.info).tolist()
+        self.stop_agreed = stats.pop() > 0  # any rank got SIGTERM/SIGINT → all stop after this step
         loss_value, gn = stats[0], float(grad_norm)
         bad = not (math.isfinite(loss_value) and math.isfinite(gn))
         scale = float(self.scaler.get_scale()) if self.amp.scaler else 1.0
@@ -269,13 +276,36 @@ class _Trainer:
                             f"step {st.step}: {st.bad_in_row} consecutive steps with a non-finite loss or "
                             f"gradient norm (loss={record['loss']}, grad_norm={record['grad_norm']}); "
                             f"the last good checkpoint is under {self.run_dir / 'checkpoints'}")
-                if st.step % cfg.ckpt_interval == 0 or st.step == end:
+                if st.step % cfg.ckpt_interval == 0 or st.step == end or self.stop_agreed:
                     last_ckpt = self.save()
                     logger.event("checkpoint", step=st.step, path=str(last_ckpt))
+                if self.stop_agreed:
+                    logger.event("interrupted", step=st.step)
+                    return TrainResult(steps=st.step, history=history, checkpoint=last_ckpt, interrupted=True)
             del batches
         if st.step >= self.total_steps:
             logger.event("done", step=st.step)
         return TrainResult(steps=st.step, history=history, checkpoint=last_ckpt)
+
+
+@contextlib.contextmanager
+def _stop_on_signals(trainer: _Trainer):
+    """SIGTERM/SIGINT (e.g. a cluster pre-empting the job) → finish the step, checkpoint, return."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        if trainer.stop_requested:  # a second signal: stop now
+            raise KeyboardInterrupt
+        trainer.stop_requested = True
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
 
 
 def pretrain(
@@ -318,7 +348,8 @@ def pretrain(
         try:
             if resume and info.is_main:
                 logger.event("resume", step=trainer.state.step, path=str(latest))
-            return trainer.run(stop_at, logger)
+            with _stop_on_signals(trainer):
+                return trainer.run(stop_at, logger)
         finally:
             logger.close()
     finally:
