@@ -150,3 +150,23 @@ def test_sigterm_checkpoints_after_the_step_and_resumes_exactly(tmp_path):
                     resume=True)
     assert not rest.interrupted
     assert _losses(full) == _losses(cut) + _losses(rest)
+
+
+@pytest.mark.parametrize("amp", ["bf16", "fp16"])
+def test_amp_modes_run_and_resume_exactly_on_cpu(tmp_path, amp):
+    full, _ = _run(tmp_path, "full", steps=4, amp=amp)
+    assert all(math.isfinite(r["loss"]) for r in full.history)
+    if amp == "fp16":  # GradScaler active: its scale is logged and restored on resume
+        assert all(r["loss_scale"] > 0 for r in full.history)
+    a, _ = _run(tmp_path, "split", steps=4, amp=amp, stop_at=2)
+    b, _ = _run(tmp_path, "split", steps=4, amp=amp, resume=True)
+    assert _losses(full) == _losses(a) + _losses(b)
+
+
+def test_resolve_amp():
+    from unim2ae.train.loop import resolve_amp
+
+    cpu = torch.device("cpu")
+    assert resolve_amp("auto", cpu).name == "fp32" and not resolve_amp("auto", cpu).scaler
+    assert resolve_amp("bf16", cpu).name == "bf16" and not resolve_amp("bf16", cpu).scaler
+    assert resolve_amp("fp16", cpu).scaler and resolve_amp("off", cpu).dtype is None
