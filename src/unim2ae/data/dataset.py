@@ -83,17 +83,27 @@ def sweep_choice(num_available: int, cfg: DataConfig, rng: np.random.Generator |
     return sorted(int(i) for i in rng.choice(num_available, cfg.num_sweeps, replace=False))
 
 
-def load_multisweep(keyframe: KeyframeRecord, cfg: DataConfig, rng: np.random.Generator | None) -> np.ndarray:
+def load_key(keyframe: KeyframeRecord, cfg: DataConfig) -> np.ndarray:
+    """The close-filtered key frame, ``(P, 5)`` float32 with ``dt = 0``."""
+    key = remove_close(load_points(keyframe.lidar_path), cfg.close_radius)
+    key[:, 4] = 0.0
+    return key
+
+
+def load_multisweep(
+    keyframe: KeyframeRecord, cfg: DataConfig, rng: np.random.Generator | None, key: np.ndarray | None = None
+) -> np.ndarray:
     """Key frame + sweeps in the key LiDAR frame, un-augmented. Returns ``(P, 5)`` float32 ``(x, y, z, i, dt)``.
+
+    The key frame's points come first. ``key``: the output of :func:`load_key` when already loaded.
 
     Raises:
         DataError: a bad ``.pcd.bin`` (see :func:`~unim2ae.data.loading.load_points`).
     """
-    key = remove_close(load_points(keyframe.lidar_path), cfg.close_radius)
-    key[:, 4] = 0.0
+    if key is None:
+        key = load_key(keyframe, cfg)
     frames = [key]
-    chosen = sweep_choice(len(keyframe.sweeps), cfg, rng)
-    for i in chosen:
+    for i in sweep_choice(len(keyframe.sweeps), cfg, rng):
         sweep = keyframe.sweeps[i]
         pts = remove_close(load_points(sweep.path), cfg.close_radius)
         pts = transform_xyz(pts, sweep.sweep2lidar)
@@ -161,9 +171,10 @@ class PretrainDataset(torch.utils.data.Dataset):
 
     def make_sample(self, keyframe: KeyframeRecord, rng: np.random.Generator | None) -> Sample:
         cfg = self.cfg
-        points = load_multisweep(keyframe, cfg, rng)
+        key = load_key(keyframe, cfg)
         if cfg.check_projection:
-            self.check_calibration(keyframe, points[points[:, 4] == 0, :3])
+            self.check_calibration(keyframe, key[:, :3])
+        points = load_multisweep(keyframe, cfg, rng, key=key)
         lidar_aug = sample_lidar_aug(cfg, rng) if rng is not None else LidarAug()
         lidar_aug_m = lidar_aug.matrix()
         points = transform_xyz(points, lidar_aug_m)
