@@ -41,6 +41,8 @@ class TrainConfig:
         seed: seeds the model RNG (per rank), the data order and the per-sample augmentation.
         device: ``auto`` (CUDA when available), ``cpu``, ``cuda``.
         find_unused_parameters: passed to DDP.
+        sync_batchnorm: under DDP on GPUs, BatchNorm layers become SyncBatchNorm (the official VFE uses
+            naiveSyncBN1d); torch has no CPU SyncBatchNorm, so gloo runs keep per-process statistics.
         progress: show a progress bar (rank 0 only).
     """
 
@@ -71,6 +73,7 @@ class TrainConfig:
     seed: int = 0
     device: Literal["auto", "cpu", "cuda"] = "auto"
     find_unused_parameters: bool = False
+    sync_batchnorm: bool = True
     progress: bool = True
 
     def __post_init__(self) -> None:

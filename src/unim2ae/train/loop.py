@@ -120,8 +120,10 @@ class _Trainer:
                  config_yaml: str, collate_fn: Callable, info: DistInfo) -> None:
         self.cfg, self.run_dir, self.config_yaml, self.info = cfg, run_dir, config_yaml, info
         self.device = info.device
+        if info.distributed and cfg.sync_batchnorm and self.device.type == "cuda":
+            model = nn.SyncBatchNorm.convert_sync_batchnorm(model)  # same parameter names
         self.model = model.to(self.device)
-        self.optimizer = build_adamw(model, cfg.lr, cfg.weight_decay, cfg.betas, cfg.eps,
+        self.optimizer = build_adamw(self.model, cfg.lr, cfg.weight_decay, cfg.betas, cfg.eps,
                                      cfg.exempt_norm_bias_embed)
         self.amp = resolve_amp(cfg.amp, self.device)
         self.scaler = torch.amp.GradScaler(self.device.type, init_scale=cfg.loss_scale_init,
