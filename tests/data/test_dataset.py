@@ -159,7 +159,7 @@ def test_projected_points_see_the_same_colour(real_index, paper_grid, seed):
 
 def test_boxes_test_mode(real_index, real_expected, test_sample):
     s = test_sample
-    exp = [b for b in real_expected["boxes"] if b["label"] >= 0]
+    exp = [b for b in real_expected["boxes"] if b["label"] >= 0 and b["num_lidar_pts"] > 0]
     lo, hi = data_range(VoxelGrid((-50.0, -50.0, -5.0, 50.0, 50.0, 3.0), (0.5, 0.5, 4.0)), 0.05)
     exp = [b for b in exp if lo[0] < b["center_lidar"][0] < hi[0] and lo[1] < b["center_lidar"][1] < hi[1]]
     assert 0 < len(exp) < real_expected["num_boxes_detection_classes"]
@@ -175,11 +175,12 @@ def test_boxes_test_mode(real_index, real_expected, test_sample):
 def test_boxes_follow_the_lidar_aug(real_index, paper_grid, seed):
     aug = PretrainDataset(real_index, DataConfig.paper(), paper_grid, train=True, seed=seed)[0]
     boxes, labels = box_array(real_index.keyframes[0])
-    moved = transform_boxes(boxes[labels >= 0], aug.lidar_aug.double().numpy())
+    valid = (labels >= 0) & np.array([b.num_lidar_pts > 0 for b in real_index.keyframes[0].boxes])
+    moved = transform_boxes(boxes[valid], aug.lidar_aug.double().numpy())
     lo, hi = data_range(paper_grid, DataConfig.paper().range_margin)
     keep = in_data_range(moved[:, :2], lo[:2], hi[:2])
     np.testing.assert_allclose(aug.boxes.numpy(), moved[keep], atol=1e-4)
-    assert aug.labels.tolist() == labels[labels >= 0][keep].tolist()
+    assert aug.labels.tolist() == labels[valid][keep].tolist()
 
 
 def test_no_sweeps_is_valid_and_padding_repeats_the_key(real_index, paper_grid, test_sample):

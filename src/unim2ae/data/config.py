@@ -32,7 +32,8 @@ class DataConfig:
             sensor frame (removes the ego vehicle's roof returns).
         range_margin: metres the data range filter sits inside the voxel grid's range.
         shuffle_points: shuffle the points in training (the official ``PointShuffle``).
-        filter_boxes: keep only detection-class boxes whose centre is inside the BEV data range.
+        filter_boxes: keep only detection-class boxes with at least ``box_min_lidar_points`` LiDAR
+            points (the official ``num_lidar_pts > 0`` mask) whose centre is inside the BEV data range.
         jpeg_draft: decode JPEGs at reduced size (DCT scaling) when the resize allows it.
         check_projection: raise when a camera's calibration projects no key-frame point into its image.
         mean, std: ImageNet normalisation of RGB in ``[0, 1]``.
@@ -53,6 +54,7 @@ class DataConfig:
     range_margin: float = 0.05
     shuffle_points: bool = True
     filter_boxes: bool = True
+    box_min_lidar_points: int = 1
     jpeg_draft: bool = True
     check_projection: bool = True
     mean: tuple[float, float, float] = (0.485, 0.456, 0.406)

@@ -196,7 +196,8 @@ class PretrainDataset(torch.utils.data.Dataset):
 
         boxes, labels = box_array(keyframe)
         if cfg.filter_boxes:
-            keep = labels >= 0
+            num_pts = np.array([b.num_lidar_pts for b in keyframe.boxes], dtype=np.int64)
+            keep = (labels >= 0) & (num_pts >= cfg.box_min_lidar_points)
             boxes, labels = boxes[keep], labels[keep]
         boxes = transform_boxes(boxes, lidar_aug_m)
         if cfg.filter_boxes:
