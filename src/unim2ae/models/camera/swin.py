@@ -115,11 +115,16 @@ class CameraEncoding:
 
 @dataclass(frozen=True)
 class StageLayout:
-    """Visible tokens of one stage and their window plans (built once, reused by every block)."""
+    """Visible tokens of one stage and their window plans (built once, reused by every block).
+
+    ``rel_index[k][b]`` is the flattened relative-position index (n·T·T,) of bucket ``b`` of
+    ``plans[k]`` (k = 0 regular, 1 shifted), shared by every block of the stage.
+    """
 
     coords_nyx: torch.Tensor  # (L, 3) int64
     grid_hw: tuple[int, int]
     plans: tuple[WindowPlan, WindowPlan]  # (regular, shifted)
+    rel_index: tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]]
 
 
 class PatchEmbed(nn.Module):
@@ -167,14 +172,23 @@ class WindowAttention(nn.Module):
         self.relative_position_bias_table = nn.Parameter(torch.zeros((2 * window - 1) ** 2, num_heads))
         nn.init.trunc_normal_(self.relative_position_bias_table, std=0.02)
 
-    def forward(self, x: torch.Tensor, coords_yx: torch.Tensor, plan: WindowPlan) -> torch.Tensor:
-        """x (L, C), coords_yx (L, 2) stage-grid coordinates → (L, C)."""
+    def forward(
+        self, x: torch.Tensor, coords_yx: torch.Tensor, plan: WindowPlan, rel_index: tuple[torch.Tensor, ...] = ()
+    ) -> torch.Tensor:
+        """x (L, C), coords_yx (L, 2) stage-grid coordinates; ``rel_index`` optional precomputed
+        flattened indices per bucket of ``plan`` → (L, C)."""
         L, C = x.shape
         q, k, v = self.qkv(x).view(L, 3, self.num_heads, C // self.num_heads).unbind(1)  # each (L, H, Dh)
+        known = {id(b.token_index): ri for b, ri in zip(plan.buckets, rel_index)}
 
         def bias_fn(token_index: torch.Tensor) -> torch.Tensor:
-            index = relative_position_index(coords_yx, token_index, self.window)  # (n, T, T)
-            return self.relative_position_bias_table[index].permute(0, 3, 1, 2)  # (n, H, T, T)
+            n, T = token_index.shape
+            flat = known.get(id(token_index))
+            if flat is None:
+                flat = relative_position_index(coords_yx, token_index, self.window).flatten()
+            # index_select: its backward (index_add) is much cheaper on CPU than advanced indexing's
+            bias = self.relative_position_bias_table.index_select(0, flat).view(n, T, T, -1)
+            return bias.permute(0, 3, 1, 2)  # (n, H, T, T)
 
         out = window_attention(q, k, v, plan, bias_fn=bias_fn)  # (L, H, Dh)
         return self.proj(out.reshape(L, C))
@@ -193,8 +207,8 @@ class SwinBlock(nn.Module):
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
 
     def forward(self, x: torch.Tensor, layout: StageLayout) -> torch.Tensor:
-        plan = layout.plans[1 if self.shifted else 0]
-        x = x + self.attn(self.norm1(x), layout.coords_nyx[:, 1:], plan)
+        k = 1 if self.shifted else 0
+        x = x + self.attn(self.norm1(x), layout.coords_nyx[:, 1:], layout.plans[k], layout.rel_index[k])
         return x + self.mlp(self.norm2(x))
 
 
@@ -208,7 +222,8 @@ class PatchMerging(nn.Module):
 
     def forward(self, x: torch.Tensor, children: torch.Tensor) -> torch.Tensor:
         """x (L, C), children (L', 4) → (L', 2C)."""
-        return self.reduction(self.norm(x[children].flatten(1)))
+        gathered = x.index_select(0, children.flatten()).view(children.shape[0], 4 * x.shape[1])
+        return self.reduction(self.norm(gathered))
 
 
 class SwinStage(nn.Module):
@@ -260,12 +275,17 @@ class MaskedSwin(nn.Module):
 
     def _layout(self, coords_nyx: torch.Tensor, num_images: int, grid_hw: tuple[int, int]) -> StageLayout:
         cfg = self.cfg
-        plans = []
+        plans, rel = [], []
         for shift in (0, cfg.window_size // 2):
             ws, sh = stage_window(grid_hw, cfg.window_size, shift)
             ids = window_ids(coords_nyx, (ws, ws), (sh, sh), grid_shape=grid_hw)
-            plans.append(plan_windows(ids, cfg.attn_buckets or default_buckets(ws)))
-        return StageLayout(coords_nyx, grid_hw, (plans[0], plans[1]))
+            plan = plan_windows(ids, cfg.attn_buckets or default_buckets(ws))
+            plans.append(plan)
+            rel.append(tuple(
+                relative_position_index(coords_nyx[:, 1:], b.token_index, cfg.window_size).flatten()
+                for b in plan.buckets
+            ))
+        return StageLayout(coords_nyx, grid_hw, (plans[0], plans[1]), (rel[0], rel[1]))
 
     def forward(self, imgs: torch.Tensor, mask: torch.Tensor | None = None) -> CameraEncoding:
         """Encode the visible parts of the images.
