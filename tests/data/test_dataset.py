@@ -11,7 +11,14 @@ from PIL import Image
 
 from unim2ae.data.batch import collate
 from unim2ae.data.config import DataConfig
-from unim2ae.data.dataset import PretrainDataset, box_array, data_range, in_data_range, load_multisweep
+from unim2ae.data.dataset import (
+    PretrainDataset,
+    box_array,
+    data_range,
+    in_data_range,
+    load_multisweep,
+    sweep_choice,
+)
 from unim2ae.data.loading import load_points
 from unim2ae.data.nuscenes import NuScenesIndex
 from unim2ae.data.transforms import transform_boxes, transform_xyz
@@ -218,3 +225,13 @@ def test_collate_two_samples(real_index, paper_grid):
     assert batch.points.shape[0] == len(a.points) + len(b.points)
     assert batch.batch_idx.tolist() == [0] * len(a.points) + [1] * len(b.points)
     assert len(batch.boxes) == 2 and batch.tokens == [a.token, b.token]
+
+
+def test_sweep_choice():
+    cfg = DataConfig.paper()  # 9 sweeps, the most recent ones (official pre-training)
+    assert sweep_choice(10, cfg, np.random.default_rng(0)) == list(range(9))
+    assert sweep_choice(4, cfg, np.random.default_rng(0)) == [0, 1, 2, 3]
+    rand = replace(cfg, random_sweeps=True)
+    picks = [tuple(sweep_choice(10, rand, np.random.default_rng(s))) for s in range(20)]
+    assert all(len(set(p)) == 9 and max(p) <= 9 for p in picks) and len(set(picks)) > 1
+    assert sweep_choice(10, rand, None) == list(range(9))  # test mode

@@ -24,7 +24,8 @@ class DataConfig:
         bev_flip_prob: LiDAR BEV flip of y (drawn independently of the image flips).
         num_sweeps: previous sweeps added to the key frame (10 frames in total by default).
         random_sweeps: in training, pick ``num_sweeps`` of the available sweeps at random when there
-            are more (the official behaviour); otherwise (and in test mode) the most recent ones.
+            are more (mmdet3d's training default); off: the most recent ones, as the official
+            pre-training config does (``test_mode=True`` in its train pipeline too).
         pad_empty_sweeps: when a keyframe has no sweep at all, repeat its key frame ``num_sweeps``
             times (the official ``pad_empty_sweeps``); off by default: such a keyframe simply has
             fewer points.
@@ -48,7 +49,7 @@ class DataConfig:
     scale_lim: tuple[float, float] = (0.95, 1.05)
     bev_flip_prob: float = 0.5
     num_sweeps: int = 9
-    random_sweeps: bool = True
+    random_sweeps: bool = False
     pad_empty_sweeps: bool = False
     close_radius: float = 2.0
     range_margin: float = 0.05
