@@ -46,7 +46,7 @@ def chamfer_distance(
     src_padding: torch.Tensor | None = None,
     dst_padding: torch.Tensor | None = None,
 ) -> ChamferDistances:
-    """Nearest-neighbour squared distances both ways, with one ``(N, K, M)`` distance tensor.
+    """Nearest-neighbour squared distances both ways.
 
     Args:
         src: ``(N, K, 3)``; dst: ``(N, M, 3)``; paddings: ``(N, K)`` / ``(N, M)`` bool, True = empty slot.
@@ -54,10 +54,21 @@ def chamfer_distance(
     if src.dim() != 3 or dst.dim() != 3 or src.shape[0] != dst.shape[0] or src.shape[2] != dst.shape[2]:
         raise ValueError(f"chamfer: expected (N, K, D) and (N, M, D), got {tuple(src.shape)}, {tuple(dst.shape)}")
     sv, dv = _valid(src, src_padding), _valid(dst, dst_padding)
-    d = (src[:, :, None, :] - dst[:, None, :, :]).pow(2).sum(-1)  # (N, K, M); exact, no mm cancellation
-    inf = torch.finfo(d.dtype).max
-    s2d = d.masked_fill(~dv[:, None, :], inf).min(dim=2).values
-    d2s = d.masked_fill(~sv[:, :, None], inf).min(dim=1).values
+    if src.shape[0] == 0 or src.shape[1] == 0 or dst.shape[1] == 0:
+        z = src.sum() * 0 + dst.sum() * 0  # keep the graph connected
+        return ChamferDistances(z.expand(src.shape[:2]), z.expand(dst.shape[:2]), sv & False, dv & False)
+    # nearest neighbours from the cheap |a|^2 + |b|^2 - 2ab form without a graph, then the exact
+    # squared distance of each chosen pair with a graph: same values and gradients as a min over the
+    # full (N, K, M, 3) difference tensor, at a fraction of its memory
+    with torch.no_grad():
+        d = (
+            src.pow(2).sum(-1)[:, :, None] + dst.pow(2).sum(-1)[:, None, :] - 2 * torch.bmm(src, dst.transpose(1, 2))
+        )  # (N, K, M)
+        inf = torch.finfo(d.dtype).max
+        nn_of_src = d.masked_fill(~dv[:, None, :], inf).argmin(dim=2)  # (N, K)
+        nn_of_dst = d.masked_fill(~sv[:, :, None], inf).argmin(dim=1)  # (N, M)
+    s2d = (src - torch.gather(dst, 1, nn_of_src[..., None].expand_as(src))).pow(2).sum(-1)
+    d2s = (dst - torch.gather(src, 1, nn_of_dst[..., None].expand_as(dst))).pow(2).sum(-1)
     has_dst, has_src = dv.any(1, keepdim=True), sv.any(1, keepdim=True)
     s2d = torch.where(sv & has_dst, s2d, torch.zeros_like(s2d))
     d2s = torch.where(dv & has_src, d2s, torch.zeros_like(d2s))

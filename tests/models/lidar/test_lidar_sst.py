@@ -1,0 +1,80 @@
+"""SST window layouts, locality, permutation equivariance, decoder token placement."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from unim2ae.models.lidar.config import LidarConfig
+from unim2ae.models.lidar.masking import build_masking
+from unim2ae.models.lidar.sst import SSTDecoder, SSTEncoder, sst_window_layouts
+from unim2ae.ops.pos_embed import window_sine_embed
+
+CFG = dataclasses.replace(
+    LidarConfig.tiny(), point_cloud_range=(-10.0, -10.0, -5.0, 10.0, 10.0, 3.0), encoder_blocks=2, decoder_blocks=1
+)  # 40 x 40 x 2, windows 8 x 8 x 1, shift (4, 4, 0)
+
+
+def _coords(n=400, B=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    grid = CFG.grid
+    cells = torch.randperm(B * grid.num_cells, generator=g)[:n]
+    return grid.unlinear_index(cells)
+
+
+def test_layouts_windows_and_positions():
+    c = _coords()
+    X, Y, Z = CFG.grid.grid_size
+    lay0, lay1 = sst_window_layouts(c, (X, Y, Z), (8, 8, 1), (4, 4, 0), (8, 16, 32, 64), 32)
+    for lay, off in ((lay0, 0), (lay1, 4)):
+        plan = lay.plan
+        seen = torch.cat([b.token_index[b.token_index >= 0] for b in plan.buckets])
+        assert torch.equal(torch.sort(seen).values, torch.arange(len(c)))
+        for b in plan.buckets:
+            for row in b.token_index:
+                t = c[row[row >= 0]]
+                # one sample, one z slice, one 8 x 8 window (with the shift offset)
+                assert len(torch.unique(t[:, 0])) == 1 and len(torch.unique(t[:, 1])) == 1
+                assert len(torch.unique((t[:, 2] + off) // 8)) == 1 and len(torch.unique((t[:, 3] + off) // 8)) == 1
+        pos_xyz = torch.stack([(c[:, 3] + off) % 8, (c[:, 2] + off) % 8, torch.zeros_like(c[:, 0])], 1)
+        torch.testing.assert_close(lay.pos, window_sine_embed(pos_xyz, (8, 8, 1), 32))
+
+
+def test_encoder_is_permutation_equivariant_and_window_local():
+    enc = SSTEncoder(CFG).eval()
+    c = _coords()
+    x = torch.randn(len(c), CFG.d_model)
+    perm = torch.randperm(len(c))
+    with torch.no_grad():
+        out = enc(x, c)
+        out_p = enc(x[perm], c[perm])
+    torch.testing.assert_close(out_p, out[perm], rtol=1e-5, atol=1e-5)
+    # the other sample never influences sample 0
+    keep = c[:, 0] == 0
+    with torch.no_grad():
+        out0 = enc(x[keep], c[keep])
+    torch.testing.assert_close(out0, out[keep], rtol=1e-5, atol=1e-5)
+
+
+def test_decoder_places_encoder_tokens_and_mask_token():
+    c = _coords()
+    m = build_masking(c, CFG.grid, 2, 0.7, 0.1, generator=torch.Generator().manual_seed(0))
+    dec = SSTDecoder(dataclasses.replace(CFG, decoder_blocks=0))  # no blocks: see the input tokens
+    enc_tokens = torch.randn(int(m.visible.sum()), CFG.d_model)
+    out = dec(enc_tokens, m)
+    assert out.shape == (m.coords_bzyx.shape[0], CFG.d_model)
+    torch.testing.assert_close(out[m.visible], enc_tokens)
+    assert torch.equal(out[~m.visible], dec.mask_token.expand(int((~m.visible).sum()), -1))
+
+
+def test_paper_shapes_and_init():
+    cfg = LidarConfig.paper()
+    enc, dec = SSTEncoder(cfg), SSTDecoder(cfg)
+    assert len(enc.blocks) == 8 and len(dec.blocks) == 6
+    layer = enc.blocks[0].layers[0]
+    assert layer.self_attn.in_proj_weight.shape == (384, 128) and layer.linear1.weight.shape == (256, 128)
+    assert 0.01 < float(dec.mask_token.detach().std()) < 0.04
+    # xavier-uniform bound sqrt(6 / (fan_in + fan_out))
+    w = layer.linear1.weight
+    assert float(w.abs().max()) <= (6 / (128 + 256)) ** 0.5 + 1e-6
