@@ -76,5 +76,5 @@ def test_paper_shapes_and_init():
     assert layer.self_attn.in_proj_weight.shape == (384, 128) and layer.linear1.weight.shape == (256, 128)
     assert 0.01 < float(dec.mask_token.detach().std()) < 0.04
     # xavier-uniform bound sqrt(6 / (fan_in + fan_out))
-    w = layer.linear1.weight
+    w = layer.linear1.weight.detach()
     assert float(w.abs().max()) <= (6 / (128 + 256)) ** 0.5 + 1e-6
