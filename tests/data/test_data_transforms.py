@@ -55,6 +55,13 @@ def test_image_too_small_for_crop_is_a_clear_error():
         sample_image_aug(DataConfig.paper(), (800, 450), None)
 
 
+def test_config_for_smaller_source_images():
+    cfg = DataConfig.tiny().for_source_width(800)
+    assert cfg.resize_lim == (0.44, 0.61) and cfg.test_resize == 0.48
+    aug = sample_image_aug(cfg, (800, 450), None)
+    assert aug.resize_dims == (384, 216) and aug.out_size == (352, 128)
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="multiples of 32"):
         DataConfig(image_size=(250, 704))

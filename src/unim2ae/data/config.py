@@ -6,7 +6,7 @@ data range filter from it (``range_margin`` inside the model range, reference §
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 
 @dataclass(frozen=True)
@@ -85,3 +85,11 @@ class DataConfig:
     def tiny(cls) -> DataConfig:
         """Half-size images (128x352 from 1600x900: every resize factor halved), 2 sweeps; for CPU runs."""
         return cls(image_size=(128, 352), resize_lim=(0.22, 0.305), test_resize=0.24, num_sweeps=2)
+
+    def for_source_width(self, width: int, reference_width: int = 1600) -> DataConfig:
+        """The same augmentation for images stored ``width`` px wide instead of ``reference_width``:
+        every resize factor is scaled by ``reference_width / width`` (the crop keeps its size), so a
+        1600-px-wide preset works on e.g. an 800-px synthetic world."""
+        f = reference_width / width
+        lo, hi = self.resize_lim
+        return replace(self, resize_lim=(lo * f, hi * f), test_resize=self.test_resize * f)
