@@ -94,9 +94,15 @@ def test_masked_equals_dense_swin_on_visible_cells():
     imgs = torch.randn(3, 3, 64, 224, dtype=torch.float64)
     mask = random_grid_mask(3, (2, 7), 0.5, generator=torch.Generator().manual_seed(1))
     enc = model(imgs, mask)
-    dense = dense_swin(model, imgs, mask)
+    dense = dense_swin(model, imgs, mask)[~mask].view(3, 7, -1)
     assert enc.tokens.shape == (3, 7, model.cfg.out_dim)
-    torch.testing.assert_close(enc.tokens, dense[~mask].view(3, 7, -1), rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(enc.tokens, dense, rtol=1e-9, atol=1e-9)
+    # gradients of every parameter agree too
+    probe = torch.randn_like(dense)
+    sparse_grads = torch.autograd.grad((enc.tokens * probe).sum(), list(model.parameters()))
+    dense_grads = torch.autograd.grad((dense * probe).sum(), list(model.parameters()))
+    for (name, _), a, b in zip(model.named_parameters(), sparse_grads, dense_grads):
+        torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-9, msg=name)
 
 
 def test_no_leakage_from_masked_pixels():
