@@ -69,6 +69,7 @@ def open_image(path: str | Path, expected_size: tuple[int, int] | None = None):
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
         raise DataError(path, f"not a readable image: {e}") from e
     if expected_size is not None and tuple(img.size) != tuple(expected_size):
+        img.close()
         w, h = expected_size
         raise DataError(path, f"image is {img.size[0]}x{img.size[1]} but the tables say {w}x{h}")
     return img
