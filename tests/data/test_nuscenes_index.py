@@ -181,3 +181,27 @@ def test_cache_file_is_plain_json(frame_copy, tmp_path):
     d = json.loads(f.read_text())
     assert d["version"] == "v1.0-mini" and len(d["keyframes"]) == 1
     assert not Path(d["keyframes"][0]["lidar_path"]).is_absolute()  # relative to the dataroot
+
+
+def test_velocity_is_rotated_into_the_lidar_frame(real_frame, real_expected, monkeypatch):
+    """Feed the devkit the global velocities behind expected.json's LiDAR-frame values (which came
+    from the full scene); the index must rotate them back (global -> ego -> LiDAR, no translation)."""
+    from nuscenes.nuscenes import NuScenes
+
+    e2g = np.asarray(real_expected["ego2global"])[:3, :3]
+    l2e = np.asarray(real_expected["lidar2ego"])[:3, :3]
+    # the converters take the global (vx, vy, 0) to the LiDAR frame: v_lidar = (R_e2g R_l2e)^T (vx, vy, 0)
+    global2lidar_xy = (e2g @ l2e).T[:2, :2]
+    v_global = {}
+    for b in real_expected["boxes"]:
+        v = b["velocity_lidar"]
+        v3 = np.full(3, np.nan) if v[0] is None else np.append(np.linalg.solve(global2lidar_xy, v), 0.0)
+        v_global[b["sample_annotation_token"]] = v3
+    monkeypatch.setattr(NuScenes, "box_velocity", lambda self, token, max_time_diff=1.5: v_global[token])
+    boxes = NuScenesIndex.from_devkit(real_frame, "v1.0-mini").keyframes[0].boxes
+    for b, e in zip(boxes, real_expected["boxes"]):
+        if e["velocity_lidar"][0] is None:
+            assert np.isnan(b.velocity).all()
+        else:
+            # the tables' float64 poses vs the float32 matrices of expected.json
+            np.testing.assert_allclose(b.velocity, e["velocity_lidar"], atol=1e-5, err_msg=b.token)
