@@ -14,6 +14,7 @@ import sys
 COMMANDS: dict[str, str] = {
     "check-data": "check_data",
     "demo": "demo",
+    "make-demo-data": "make_demo_data",
 }
 
 

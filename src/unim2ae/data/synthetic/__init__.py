@@ -1,0 +1,22 @@
+"""A synthetic driving world written as a genuine nuScenes-format dataroot (see docs/synthetic.md).
+
+``write_dataset(out, SyntheticConfig(...))`` builds scenes (straight, curved or intersection roads
+with lanes, markings, crosswalks, sidewalks, curbs, buildings, poles, trees, walls and objects of the
+10 detection classes), ray-casts a 32-beam LiDAR and six cameras through the same primitives, and
+writes the 13 tables, sensor files and map layers that ``NuScenes(version, dataroot)`` loads.
+"""
+
+from unim2ae.data.synthetic.config import DEMO_IMAGE_SIZE, CameraConfig, LidarConfig, SyntheticConfig
+from unim2ae.data.synthetic.maps import load_map_layers, rasterize_layers
+from unim2ae.data.synthetic.writer import DatasetSummary, write_dataset
+
+__all__ = [
+    "DEMO_IMAGE_SIZE",
+    "CameraConfig",
+    "DatasetSummary",
+    "LidarConfig",
+    "SyntheticConfig",
+    "load_map_layers",
+    "rasterize_layers",
+    "write_dataset",
+]

@@ -1,0 +1,267 @@
+"""Vectorised ray casting against the world's primitives: a ground plane, yaw boxes, vertical cylinders.
+
+All rays of one sensor frame share one origin, so casting is done in a world-aligned frame centred on
+that origin (float32 stays exact to micrometres at hundreds of metres from the global origin).
+Culling: each sensor bounds, per primitive, the rectangle of its ray grid that can hit it (the
+camera projects the primitive's corners, clipped at the near plane; the LiDAR bounds azimuth and
+elevation); only those (ray, primitive) pairs get the exact test. Cost follows the rays a primitive
+covers, not rays x primitives.
+
+Primitive index convention: boxes are ``0..B-1``, cylinders ``B..B+C-1``; ``GROUND = -1``, ``MISS = -2``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+GROUND = -1
+MISS = -2
+_EPS_T = 1e-4
+
+
+@dataclass(frozen=True)
+class Primitives:
+    """The world's solid geometry at one instant, global frame, float64.
+
+    Args:
+        box_center (B, 3), box_half (B, 3) half extents along the box's (length, width, height) axes,
+        box_yaw (B,) rotation about +z; cyl_center (C, 2) xy, cyl_radius (C,), cyl_z (C, 2) bottom/top.
+    """
+
+    box_center: np.ndarray
+    box_half: np.ndarray
+    box_yaw: np.ndarray
+    cyl_center: np.ndarray
+    cyl_radius: np.ndarray
+    cyl_z: np.ndarray
+
+    @property
+    def num_boxes(self) -> int:
+        return len(self.box_center)
+
+    @property
+    def num(self) -> int:
+        return len(self.box_center) + len(self.cyl_center)
+
+
+_EDGES = np.array([[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7], [0, 4], [1, 5], [2, 6], [3, 7]])
+
+
+def primitive_corners(prims: Primitives) -> np.ndarray:
+    """``(P, 8, 3)`` corners of every box and of every cylinder's bounding box (global frame).
+
+    Corner ``k`` has signs ``(+-x, +-y, +-z)`` from the bits of ``k`` (bit 2: x, bit 1: y, bit 0: z).
+    """
+    signs = np.array([[(k >> 2) & 1, (k >> 1) & 1, k & 1] for k in range(8)], dtype=np.float64) * 2 - 1
+    c, s = np.cos(prims.box_yaw), np.sin(prims.box_yaw)
+    local = signs[None] * prims.box_half[:, None]  # (B, 8, 3)
+    box = np.stack(
+        [
+            prims.box_center[:, None, 0] + c[:, None] * local[..., 0] - s[:, None] * local[..., 1],
+            prims.box_center[:, None, 1] + s[:, None] * local[..., 0] + c[:, None] * local[..., 1],
+            prims.box_center[:, None, 2] + local[..., 2],
+        ],
+        -1,
+    )
+    r = prims.cyl_radius[:, None]
+    zmid = prims.cyl_z.mean(1)[:, None]
+    zh = 0.5 * (prims.cyl_z[:, 1] - prims.cyl_z[:, 0])[:, None]
+    cyl = np.stack(
+        [
+            prims.cyl_center[:, None, 0] + signs[None, :, 0] * r,
+            prims.cyl_center[:, None, 1] + signs[None, :, 1] * r,
+            zmid + signs[None, :, 2] * zh,
+        ],
+        -1,
+    )
+    return np.concatenate([box.reshape(-1, 8, 3), cyl.reshape(-1, 8, 3)], 0)
+
+
+def clip_edges_near(pc: np.ndarray, near: float) -> tuple[np.ndarray, np.ndarray]:
+    """Corners ``(P, 8, 3)`` (z = depth) -> points ``(P, 20, 3)`` of the box clipped to ``z >= near``.
+
+    Returns the in-front corners plus every edge's crossing of the near plane, and a validity mask.
+    """
+    a, b = pc[:, _EDGES[:, 0]], pc[:, _EDGES[:, 1]]
+    za, zb = a[..., 2], b[..., 2]
+    cross = (za >= near) != (zb >= near)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        alpha = np.where(cross, (near - za) / np.where(cross, zb - za, 1.0), 0.0)
+    q = a + alpha[..., None] * (b - a)
+    q[..., 2] = np.where(cross, near, q[..., 2])
+    pts = np.concatenate([pc, q], 1)
+    valid = np.concatenate([pc[..., 2] >= near, cross], 1)
+    return pts, valid
+
+
+@dataclass(frozen=True)
+class Hits:
+    """Nearest hit per ray (world-aligned frame; ``t`` is the distance along the unit ray).
+
+    Args:
+        t (N,) float32, inf where missed; prim (N,) int64 (GROUND, MISS or a primitive index);
+        normal (N, 3) float32 world frame; local (N, 3) float32 pattern coordinates (box: hit / half
+        extent in [-1, 1]; cylinder: (cos, sin) of the hit angle and height fraction); dirs (N, 3)
+        world-frame ray directions; pair_ray, pair_prim (K,) every (ray, primitive) that intersects,
+        occluded or not (for visibility fractions).
+    """
+
+    t: torch.Tensor
+    prim: torch.Tensor
+    normal: torch.Tensor
+    local: torch.Tensor
+    dirs: torch.Tensor
+    pair_ray: torch.Tensor
+    pair_prim: torch.Tensor
+
+
+def _ray_box(d, c, h, yaw):
+    """Rays from the origin with directions ``d (K, 3)`` vs yaw boxes centred at ``c (K, 3)``."""
+    cs, sn = torch.cos(yaw), torch.sin(yaw)
+    ox, oy, oz = -c[:, 0], -c[:, 1], -c[:, 2]
+    lo = torch.stack([cs * ox + sn * oy, -sn * ox + cs * oy, oz], 1)
+    ld = torch.stack([cs * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + cs * d[:, 1], d[:, 2]], 1)
+    ld_safe = torch.where(ld.abs() < 1e-9, torch.full_like(ld, 1e-9), ld)
+    inv = 1.0 / ld_safe
+    t1 = (-h - lo) * inv
+    t2 = (h - lo) * inv
+    tnear, axis = torch.minimum(t1, t2).max(1)
+    tfar = torch.maximum(t1, t2).min(1).values
+    ok = (tnear <= tfar) & (tnear > _EPS_T)
+    ln = torch.zeros_like(ld)
+    ln.scatter_(1, axis[:, None], -torch.sign(ld_safe.gather(1, axis[:, None])))
+    normal = torch.stack([cs * ln[:, 0] - sn * ln[:, 1], sn * ln[:, 0] + cs * ln[:, 1], ln[:, 2]], 1)
+    local = ((lo + tnear[:, None] * ld) / h).clamp(-1, 1)
+    return torch.where(ok, tnear, torch.full_like(tnear, np.inf)), normal, local
+
+
+def _ray_cylinder(d, cxy, r, z):
+    """Rays from the origin vs vertical capped cylinders (axis at ``cxy (K, 2)``, ``z (K, 2)``)."""
+    ox, oy = -cxy[:, 0], -cxy[:, 1]
+    dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+    a = dx * dx + dy * dy
+    b = 2 * (ox * dx + oy * dy)
+    cc = ox * ox + oy * oy - r * r
+    disc = b * b - 4 * a * cc
+    a_safe = a.clamp(min=1e-12)
+    ts = (-b - torch.sqrt(disc.clamp(min=0))) / (2 * a_safe)
+    zs = ts * dz
+    inf = torch.full_like(ts, np.inf)
+    side = torch.where((disc >= 0) & (a > 1e-12) & (ts > _EPS_T) & (zs >= z[:, 0]) & (zs <= z[:, 1]), ts, inf)
+    dz_safe = torch.where(dz.abs() < 1e-9, torch.full_like(dz, 1e-9), dz)
+
+    def cap(zc):
+        tc = zc / dz_safe
+        px, py = ox + tc * dx, oy + tc * dy
+        return torch.where((tc > _EPS_T) & (px * px + py * py <= r * r), tc, inf)
+
+    top, bottom = cap(z[:, 1]), cap(z[:, 0])
+    t = torch.minimum(side, torch.minimum(top, bottom))
+    px, py = ox + t * dx, oy + t * dy
+    rad = torch.sqrt(px * px + py * py).clamp(min=1e-9)
+    is_side = t == side
+    nz = torch.where(t == top, 1.0, -1.0)
+    normal = torch.stack(
+        [torch.where(is_side, px / rad, 0.0), torch.where(is_side, py / rad, 0.0), torch.where(is_side, 0.0, nz)], 1
+    )
+    frac = ((t * dz - z[:, 0]) / (z[:, 1] - z[:, 0]).clamp(min=1e-9)).clamp(0, 1)
+    local = torch.stack([px / rad, py / rad, torch.where(torch.isfinite(frac), frac, 0.0)], 1)
+    return t, normal, local
+
+
+def cast(
+    dirs: torch.Tensor,
+    grid_shape: tuple[int, int],
+    rects: np.ndarray,
+    sensor2global: np.ndarray,
+    prims: Primitives,
+    max_range: float,
+    wrap_cols: bool = False,
+) -> Hits:
+    """Nearest hit of every ray of a sensor at ``sensor2global (4, 4)`` in the world ``prims``.
+
+    Args:
+        dirs (N, 3) float32 unit directions in the sensor frame, ``N = H * W`` row-major for
+        ``grid_shape = (H, W)``; rects (P, 4) int64 ``[row0, row1, col0, col1)`` per primitive: the
+        only rays that can hit it (a conservative bound the sensor computes; ``col`` wraps modulo W
+        when ``wrap_cols``). Hits beyond ``max_range`` are misses. The ground is the plane z = 0.
+    """
+    h, w = grid_shape
+    rot = torch.from_numpy(np.asarray(sensor2global[:3, :3], dtype=np.float32))
+    origin = np.asarray(sensor2global[:3, 3], dtype=np.float64)
+    dirs = dirs @ rot.T  # (N, 3) world-aligned
+    n = dirs.shape[0]
+    t_best = torch.full((n,), np.inf)
+    prim_best = torch.full((n,), MISS, dtype=torch.int64)
+    normal = torch.zeros((n, 3))
+    local = torch.zeros((n, 3))
+    pair_ray = torch.zeros(0, dtype=torch.int64)
+    pair_prim = torch.zeros(0, dtype=torch.int64)
+
+    rects = torch.from_numpy(np.asarray(rects, dtype=np.int64).reshape(-1, 4))
+    rh = (rects[:, 1] - rects[:, 0]).clamp(min=0)
+    rw = (rects[:, 3] - rects[:, 2]).clamp(min=0, max=w)
+    counts = rh * rw
+    if prims.num and int(counts.sum()):
+        pid = torch.repeat_interleave(torch.arange(len(rects)), counts)
+        starts = torch.cumsum(counts, 0) - counts
+        loc = torch.arange(int(counts.sum())) - starts[pid]
+        width = rw[pid]
+        row = rects[pid, 0] + loc // width
+        col = rects[pid, 2] + loc % width
+        if wrap_cols:
+            col = col % w
+        ray, prim = row * w + col, pid
+        nb = prims.num_boxes
+        t_pair = torch.full(ray.shape, np.inf)
+        n_pair = torch.zeros((len(ray), 3))
+        l_pair = torch.zeros((len(ray), 3))
+        isb = prim < nb
+        if isb.any():
+            pb = prim[isb]
+            t_b, n_b, l_b = _ray_box(
+                dirs[ray[isb]],
+                torch.from_numpy((prims.box_center - origin).astype(np.float32))[pb],
+                torch.from_numpy(prims.box_half.astype(np.float32))[pb],
+                torch.from_numpy(prims.box_yaw.astype(np.float32))[pb],
+            )
+            t_pair[isb], n_pair[isb], l_pair[isb] = t_b, n_b, l_b
+        isc = ~isb
+        if isc.any():
+            pc = prim[isc] - nb
+            cxy = torch.from_numpy((prims.cyl_center - origin[:2]).astype(np.float32))[pc]
+            cz = torch.from_numpy((prims.cyl_z - origin[2]).astype(np.float32))[pc]
+            rr = torch.from_numpy(prims.cyl_radius.astype(np.float32))[pc]
+            t_c, n_c, l_c = _ray_cylinder(dirs[ray[isc]], cxy, rr, cz)
+            t_pair[isc], n_pair[isc], l_pair[isc] = t_c, n_c, l_c
+        hit = torch.isfinite(t_pair)
+        ray, prim, t_pair, n_pair, l_pair = ray[hit], prim[hit], t_pair[hit], n_pair[hit], l_pair[hit]
+        pair_ray, pair_prim = ray, prim
+        if len(ray):
+            t_best.scatter_reduce_(0, ray, t_pair, reduce="amin")
+            win = t_pair == t_best[ray]
+            big = len(ray)
+            best_pair = torch.full((n,), big, dtype=torch.int64)
+            best_pair.scatter_reduce_(0, ray[win], torch.arange(big)[win], reduce="amin")
+            has = best_pair < big
+            bp = best_pair[has]
+            prim_best[has] = prim[bp]
+            normal[has] = n_pair[bp]
+            local[has] = l_pair[bp]
+
+    # the ground plane z = 0
+    oz = float(origin[2])
+    dz = dirs[:, 2]
+    t_g = torch.where(dz < -1e-9, -oz / dz.clamp(max=-1e-9), torch.full_like(dz, np.inf))
+    g = t_g < t_best
+    t_best = torch.where(g, t_g, t_best)
+    prim_best = torch.where(g, torch.full_like(prim_best, GROUND), prim_best)
+    normal[g] = torch.tensor([0.0, 0.0, 1.0])
+    local[g] = 0.0
+    far = t_best > max_range
+    t_best = torch.where(far, torch.full_like(t_best, np.inf), t_best)
+    prim_best = torch.where(far, torch.full_like(prim_best, MISS), prim_best)
+    return Hits(t=t_best, prim=prim_best, normal=normal, local=local, dirs=dirs, pair_ray=pair_ray, pair_prim=pair_prim)
