@@ -35,10 +35,11 @@ def test_index_loads_real_frame(real_index, real_expected):
 def test_official_splits(real_index, real_expected):
     k = real_index.keyframes[0]
     assert [x.token for x in real_index.select(real_expected["eval_split"])] == [k.token]
-    assert real_index.select("mini_val") == []
-    assert real_index.select("val") == []
+    assert len(real_index.select("mini_val")) == 0
+    assert len(real_index.select("val")) == 0
     assert [x.token for x in real_index.select(scenes=[k.scene_name])] == [k.token]
-    assert real_index.select("mini_train", scenes=["scene-0553"]) == []
+    assert len(real_index.select("mini_train", scenes=["scene-0553"])) == 0
+    assert len(real_index.select()) == len(real_index)
     with pytest.raises(KeyError, match="unknown split"):
         real_index.select("trainval")
 
@@ -90,7 +91,7 @@ def test_boxes_match_expected(real_index, real_expected):
 def test_cache_hit_roundtrip_and_invalidation(frame_copy, tmp_path, monkeypatch):
     cache = tmp_path / "cache"
     built = NuScenesIndex.build(frame_copy, "v1.0-mini", cache_dir=cache)
-    assert len(list(cache.glob("index-*.json"))) == 1
+    assert len(list(cache.glob("index-*.npz"))) == 1
 
     calls = []
     real_from_devkit = NuScenesIndex.from_devkit.__func__
@@ -120,13 +121,13 @@ def test_cache_hit_roundtrip_and_invalidation(frame_copy, tmp_path, monkeypatch)
     assert len(calls) == 1
     # a different max_sweeps is a different cache entry
     NuScenesIndex.build(frame_copy, "v1.0-mini", max_sweeps=3, cache_dir=cache)
-    assert len(calls) == 2 and len(list(cache.glob("index-*.json"))) == 2
+    assert len(calls) == 2 and len(list(cache.glob("index-*.npz"))) == 2
 
 
 def test_corrupt_cache_is_rebuilt(frame_copy, tmp_path):
     cache = tmp_path / "cache"
     NuScenesIndex.build(frame_copy, "v1.0-mini", cache_dir=cache)
-    (f,) = cache.glob("index-*.json")
+    (f,) = cache.glob("index-*.npz")
     f.write_text("{not json")
     assert len(NuScenesIndex.build(frame_copy, "v1.0-mini", cache_dir=cache)) == 1
 
@@ -175,13 +176,14 @@ def test_sweep_ego_motion_matters(frame_with_sweep, tmp_path):
     assert np.abs(sweep[:, :3] - key[:, :3]).max() > 0.5
 
 
-def test_cache_file_is_plain_json(frame_copy, tmp_path):
+def test_cache_file_is_pickle_free(frame_copy, tmp_path):
     NuScenesIndex.build(frame_copy, "v1.0-mini", cache_dir=tmp_path)
-    (f,) = tmp_path.glob("index-*.json")
-    d = json.loads(f.read_text())
-    assert d["version"] == "v1.0-mini" and len(d["keyframes"]) == 1
-    assert not Path(d["keyframes"][0]["lidar_path"]).is_absolute()  # relative to the dataroot
-
+    (f,) = tmp_path.glob("index-*.npz")
+    with np.load(f, allow_pickle=False) as z:  # would raise on any pickled object
+        meta = json.loads(z["meta_json"].tobytes())
+        assert meta["version"] == "v1.0-mini" and len(z["kf_token"]) == 1
+        assert not Path(z["kf_lidar_path"][0].decode()).is_absolute()  # relative to the dataroot
+        assert all(z[k].dtype != object for k in z.files)
 
 def test_velocity_is_rotated_into_the_lidar_frame(real_frame, real_expected, monkeypatch):
     """Feed the devkit the global velocities behind expected.json's LiDAR-frame values (which came

@@ -25,6 +25,7 @@ import torch
 from unim2ae.data.batch import Sample
 from unim2ae.data.config import DataConfig
 from unim2ae.data.errors import DataError
+from unim2ae.data.index_table import KeyframeTable
 from unim2ae.data.loading import load_points, remove_close
 from unim2ae.data.nuscenes import KeyframeRecord, NuScenesIndex
 from unim2ae.data.transforms import (
@@ -135,7 +136,10 @@ class PretrainDataset(torch.utils.data.Dataset):
         train: bool = True,
         seed: int = 0,
     ) -> None:
-        self.keyframes = tuple(keyframes.keyframes if isinstance(keyframes, NuScenesIndex) else keyframes)
+        if isinstance(keyframes, NuScenesIndex):
+            keyframes = keyframes.keyframes
+        # a KeyframeTable stays columnar (cheap to share with DataLoader workers); lists are kept as given
+        self.keyframes = keyframes if isinstance(keyframes, KeyframeTable) else tuple(keyframes)
         self.cfg = cfg
         self.grid = grid
         self.train = train

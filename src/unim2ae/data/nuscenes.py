@@ -30,7 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from unim2ae.data.errors import DataError
-from unim2ae.geometry.transforms import intrinsics_4x4, invert_rigid, rigid_matrix
+from unim2ae.data.index_table import KeyframeTable, columns_from_records, load_columns, load_meta, save_columns
+from unim2ae.data.records import BoxRecord, CameraRecord, KeyframeRecord, SweepRecord, frozen_array
+from unim2ae.geometry.transforms import invert_rigid, rigid_matrix
 
 LIDAR = "LIDAR_TOP"
 # The camera order of the info files (reference §1.1); every per-camera tensor follows it.
@@ -68,205 +70,7 @@ CATEGORY_TO_CLASS = {
 IGNORE_LABEL = -1
 # The official scene splits exposed by the index (nuscenes.utils.splits.create_splits_scenes).
 SPLITS = ("train", "val", "test", "mini_train", "mini_val")
-CACHE_FORMAT = 1
-
-
-def _frozen(a, shape: tuple[int, ...]) -> np.ndarray:
-    out = np.array(a, dtype=np.float64).reshape(shape)
-    out.flags.writeable = False
-    return out
-
-
-# ---- records ---------------------------------------------------------------------------------
-@dataclass(frozen=True, eq=False)
-class SweepRecord:
-    """One previous (non-key) LiDAR frame of a keyframe.
-
-    Attributes:
-        path: absolute path of the ``.pcd.bin``.
-        sweep2lidar: ``(4, 4)`` float64, sweep LiDAR -> key LiDAR.
-        time_lag: ``t_key - t_sweep`` in seconds (>= 0).
-    """
-
-    token: str
-    path: str
-    timestamp_us: int
-    sweep2lidar: np.ndarray
-    time_lag: float
-
-
-@dataclass(frozen=True, eq=False)
-class CameraRecord:
-    """One camera image of a keyframe, calibrated against the key LiDAR.
-
-    Attributes:
-        intrinsics: ``(3, 3)`` float64 camera matrix of the original ``width x height`` image.
-        lidar2cam: ``(4, 4)`` float64 key LiDAR -> camera (ego motion between timestamps included).
-    """
-
-    name: str
-    token: str
-    path: str
-    timestamp_us: int
-    width: int
-    height: int
-    intrinsics: np.ndarray
-    lidar2cam: np.ndarray
-
-    @property
-    def lidar2img(self) -> np.ndarray:
-        """``(4, 4)`` un-augmented LiDAR -> ``(u*d, v*d, d, 1)`` on the original image."""
-        return intrinsics_4x4(self.intrinsics) @ self.lidar2cam
-
-
-@dataclass(frozen=True, eq=False)
-class BoxRecord:
-    """One annotated box in the key LiDAR frame (conventions in the module docstring)."""
-
-    token: str
-    category_name: str
-    class_name: str | None
-    label: int
-    center: np.ndarray
-    size_lwh: np.ndarray
-    yaw: float
-    velocity: np.ndarray
-    num_lidar_pts: int
-    num_radar_pts: int
-
-
-@dataclass(frozen=True, eq=False)
-class KeyframeRecord:
-    """One keyframe (nuScenes ``sample``): key LiDAR, sweeps (most recent first), cameras, boxes.
-
-    ``cameras`` follows :data:`CAMERAS`; ``sweeps`` holds at most the index's ``max_sweeps``.
-    """
-
-    token: str
-    scene_token: str
-    scene_name: str
-    timestamp_us: int
-    lidar_token: str
-    lidar_path: str
-    lidar2ego: np.ndarray
-    ego2global: np.ndarray
-    sweeps: tuple[SweepRecord, ...]
-    cameras: tuple[CameraRecord, ...]
-    boxes: tuple[BoxRecord, ...]
-
-    def camera(self, name: str) -> CameraRecord:
-        for cam in self.cameras:
-            if cam.name == name:
-                return cam
-        raise KeyError(f"keyframe {self.token} has no camera {name}")
-
-
-# ---- JSON (de)serialisation; paths are stored relative to the dataroot --------------------------
-def _rel(path: str, root: Path) -> str:
-    return os.path.relpath(path, root)
-
-
-def _keyframe_to_json(k: KeyframeRecord, root: Path) -> dict:
-    return {
-        "token": k.token,
-        "scene_token": k.scene_token,
-        "scene_name": k.scene_name,
-        "timestamp_us": k.timestamp_us,
-        "lidar_token": k.lidar_token,
-        "lidar_path": _rel(k.lidar_path, root),
-        "lidar2ego": k.lidar2ego.tolist(),
-        "ego2global": k.ego2global.tolist(),
-        "sweeps": [
-            {
-                "token": s.token,
-                "path": _rel(s.path, root),
-                "timestamp_us": s.timestamp_us,
-                "sweep2lidar": s.sweep2lidar.tolist(),
-                "time_lag": s.time_lag,
-            }
-            for s in k.sweeps
-        ],
-        "cameras": [
-            {
-                "name": c.name,
-                "token": c.token,
-                "path": _rel(c.path, root),
-                "timestamp_us": c.timestamp_us,
-                "width": c.width,
-                "height": c.height,
-                "intrinsics": c.intrinsics.tolist(),
-                "lidar2cam": c.lidar2cam.tolist(),
-            }
-            for c in k.cameras
-        ],
-        "boxes": [
-            {
-                "token": b.token,
-                "category_name": b.category_name,
-                "class_name": b.class_name,
-                "label": b.label,
-                "center": b.center.tolist(),
-                "size_lwh": b.size_lwh.tolist(),
-                "yaw": b.yaw,
-                # JSON has no NaN: unknown velocity components are stored as null.
-                "velocity": [None if not np.isfinite(v) else float(v) for v in b.velocity],
-                "num_lidar_pts": b.num_lidar_pts,
-                "num_radar_pts": b.num_radar_pts,
-            }
-            for b in k.boxes
-        ],
-    }
-
-
-def _keyframe_from_json(d: dict, root: Path) -> KeyframeRecord:
-    return KeyframeRecord(
-        token=d["token"],
-        scene_token=d["scene_token"],
-        scene_name=d["scene_name"],
-        timestamp_us=int(d["timestamp_us"]),
-        lidar_token=d["lidar_token"],
-        lidar_path=str(root / d["lidar_path"]),
-        lidar2ego=_frozen(d["lidar2ego"], (4, 4)),
-        ego2global=_frozen(d["ego2global"], (4, 4)),
-        sweeps=tuple(
-            SweepRecord(
-                token=s["token"],
-                path=str(root / s["path"]),
-                timestamp_us=int(s["timestamp_us"]),
-                sweep2lidar=_frozen(s["sweep2lidar"], (4, 4)),
-                time_lag=float(s["time_lag"]),
-            )
-            for s in d["sweeps"]
-        ),
-        cameras=tuple(
-            CameraRecord(
-                name=c["name"],
-                token=c["token"],
-                path=str(root / c["path"]),
-                timestamp_us=int(c["timestamp_us"]),
-                width=int(c["width"]),
-                height=int(c["height"]),
-                intrinsics=_frozen(c["intrinsics"], (3, 3)),
-                lidar2cam=_frozen(c["lidar2cam"], (4, 4)),
-            )
-            for c in d["cameras"]
-        ),
-        boxes=tuple(
-            BoxRecord(
-                token=b["token"],
-                category_name=b["category_name"],
-                class_name=b["class_name"],
-                label=int(b["label"]),
-                center=_frozen(b["center"], (3,)),
-                size_lwh=_frozen(b["size_lwh"], (3,)),
-                yaw=float(b["yaw"]),
-                velocity=_frozen([np.nan if v is None else v for v in b["velocity"]], (2,)),
-                num_lidar_pts=int(b["num_lidar_pts"]),
-                num_radar_pts=int(b["num_radar_pts"]),
-            )
-            for b in d["boxes"]
-        ),
-    )
+CACHE_FORMAT = 2
 
 
 # ---- building from the devkit -------------------------------------------------------------------
@@ -289,7 +93,7 @@ def _sweeps(nusc, lidar_sd: dict, global2lidar: np.ndarray, root: Path, max_swee
                 token=sd["token"],
                 path=str(root / sd["filename"]),
                 timestamp_us=int(sd["timestamp"]),
-                sweep2lidar=_frozen(global2lidar @ e2g @ s2e, (4, 4)),
+                sweep2lidar=frozen_array(global2lidar @ e2g @ s2e, (4, 4)),
                 time_lag=(int(lidar_sd["timestamp"]) - int(sd["timestamp"])) * 1e-6,
             )
         )
@@ -316,8 +120,8 @@ def _cameras(nusc, sample: dict, lidar2global: np.ndarray, root: Path) -> tuple[
                 timestamp_us=int(sd["timestamp"]),
                 width=int(sd["width"]),
                 height=int(sd["height"]),
-                intrinsics=_frozen(k, (3, 3)),
-                lidar2cam=_frozen(lidar2cam, (4, 4)),
+                intrinsics=frozen_array(k, (3, 3)),
+                lidar2cam=frozen_array(lidar2cam, (4, 4)),
             )
         )
     return tuple(out)
@@ -350,10 +154,10 @@ def _boxes(nusc, sample: dict, lidar2ego: np.ndarray, ego2global: np.ndarray) ->
                 category_name=ann["category_name"],
                 class_name=cls,
                 label=CLASSES.index(cls) if cls is not None else IGNORE_LABEL,
-                center=_frozen(box.center, (3,)),
-                size_lwh=_frozen([l, w, h], (3,)),
+                center=frozen_array(box.center, (3,)),
+                size_lwh=frozen_array([l, w, h], (3,)),
                 yaw=float(box.orientation.yaw_pitch_roll[0]),
-                velocity=_frozen(v_lidar[:2], (2,)),
+                velocity=frozen_array(v_lidar[:2], (2,)),
                 num_lidar_pts=int(ann["num_lidar_pts"]),
                 num_radar_pts=int(ann["num_radar_pts"]),
             )
@@ -379,8 +183,8 @@ def keyframes_from_devkit(nusc, root: Path, max_sweeps: int) -> list[KeyframeRec
                 timestamp_us=int(sample["timestamp"]),
                 lidar_token=lidar_sd["token"],
                 lidar_path=str(root / lidar_sd["filename"]),
-                lidar2ego=_frozen(lidar2ego, (4, 4)),
-                ego2global=_frozen(ego2global, (4, 4)),
+                lidar2ego=frozen_array(lidar2ego, (4, 4)),
+                ego2global=frozen_array(ego2global, (4, 4)),
                 sweeps=_sweeps(nusc, lidar_sd, invert_rigid(lidar2global), root, max_sweeps),
                 cameras=_cameras(nusc, sample, lidar2global, root),
                 boxes=_boxes(nusc, sample, lidar2ego, ego2global),
@@ -413,14 +217,7 @@ def default_cache_dir(dataroot: Path) -> Path:
 
 def cache_path(cache_dir: Path, dataroot: Path, version: str, max_sweeps: int) -> Path:
     key = hashlib.sha1(f"{dataroot}|{version}|{max_sweeps}|{CACHE_FORMAT}".encode()).hexdigest()[:16]
-    return cache_dir / f"index-{version}-{key}.json"
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    return cache_dir / f"index-{version}-{key}.npz"
 
 
 # ---- the index --------------------------------------------------------------------------------
@@ -430,7 +227,9 @@ class NuScenesIndex:
 
     Attributes:
         dataroot: absolute path of the dataroot.
-        keyframes: every sample, sorted by timestamp.
+        keyframes: every sample, sorted by timestamp: a read-only sequence of
+            :class:`KeyframeRecord` (built on access from shared numpy columns, see
+            :mod:`unim2ae.data.index_table`).
         splits: official split name -> scene names (``SPLITS``); scenes of this dataroot that are in
             no official split are reachable through :meth:`select` with ``scenes=``.
     """
@@ -438,7 +237,7 @@ class NuScenesIndex:
     dataroot: str
     version: str
     max_sweeps: int
-    keyframes: tuple[KeyframeRecord, ...]
+    keyframes: KeyframeTable
     splits: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
     @classmethod
@@ -455,7 +254,7 @@ class NuScenesIndex:
         Args:
             max_sweeps: previous LiDAR sweeps kept per keyframe (the info converter keeps 10; the
                 dataset then uses ``DataConfig.num_sweeps`` of them).
-            cache_dir: where the JSON cache lives (default :func:`default_cache_dir`).
+            cache_dir: where the cache file lives (default :func:`default_cache_dir`).
         Raises:
             DataError: the dataroot or its version folder is missing, or the devkit cannot load it.
         """
@@ -471,17 +270,24 @@ class NuScenesIndex:
         cache_file = cache_path(Path(cache_dir) if cache_dir else default_cache_dir(root), root, version, max_sweeps)
         if use_cache and cache_file.is_file():
             try:
-                cached = json.loads(cache_file.read_text())
-            except (OSError, json.JSONDecodeError):
-                cached = None  # an unreadable cache is rebuilt, never trusted
-            if cached and cached.get("format") == CACHE_FORMAT and cached.get("fingerprint") == fingerprint:
-                return cls._from_json(cached, root)
+                meta = load_meta(cache_file)
+                if meta.get("format") == CACHE_FORMAT and meta.get("fingerprint") == fingerprint:
+                    cols, meta = load_columns(cache_file)
+                    return cls._from_columns(cols, meta, root)
+            except (OSError, ValueError, KeyError, json.JSONDecodeError):
+                pass  # an unreadable cache is rebuilt, never trusted
         index = cls.from_devkit(root, version, max_sweeps)
         if use_cache:
-            payload = index._to_json()
-            payload["fingerprint"] = fingerprint
+            meta = {
+                "format": CACHE_FORMAT,
+                "dataroot": index.dataroot,
+                "version": version,
+                "max_sweeps": max_sweeps,
+                "splits": {k: list(v) for k, v in index.splits.items()},
+                "fingerprint": fingerprint,
+            }
             try:
-                _write_atomic(cache_file, json.dumps(payload))
+                save_columns(cache_file, index.keyframes.cols, meta)
             except OSError:
                 pass  # a read-only cache location only costs a rebuild next time
         return index
@@ -499,26 +305,35 @@ class NuScenesIndex:
             nusc = NuScenes(version=version, dataroot=str(root), verbose=False)
         except (AssertionError, FileNotFoundError, KeyError, json.JSONDecodeError) as e:
             raise DataError(version_dir, f"nuscenes-devkit cannot load the tables: {type(e).__name__}: {e}") from e
-        keyframes = keyframes_from_devkit(nusc, root, max_sweeps)
-        return cls(str(root), version, max_sweeps, tuple(keyframes), official_splits())
+        records = keyframes_from_devkit(nusc, root, max_sweeps)
+        table = KeyframeTable(columns_from_records(records, root), root)
+        return cls(str(root), version, max_sweeps, table, official_splits())
+
+    @classmethod
+    def _from_columns(cls, cols: dict[str, np.ndarray], meta: dict, root: Path) -> NuScenesIndex:
+        splits = {k: tuple(v) for k, v in meta["splits"].items()}
+        return cls(str(root), meta["version"], int(meta["max_sweeps"]), KeyframeTable(cols, root), splits)
 
     # ---- queries ----
     def __len__(self) -> int:
         return len(self.keyframes)
 
     def by_token(self, token: str) -> KeyframeRecord:
-        for k in self.keyframes:
-            if k.token == token:
-                return k
-        raise KeyError(f"no keyframe {token} in {self.dataroot} {self.version}")
+        rows = np.flatnonzero(self.keyframes.cols["kf_token"] == token.encode("utf-8"))
+        if len(rows) == 0:
+            raise KeyError(f"no keyframe {token} in {self.dataroot} {self.version}")
+        return self.keyframes[int(rows[0])]
 
     @property
     def scene_names(self) -> tuple[str, ...]:
         """Scene names present in this dataroot, in keyframe order."""
-        return tuple(dict.fromkeys(k.scene_name for k in self.keyframes))
+        return tuple(dict.fromkeys(self.keyframes.scene_names))
 
-    def select(self, split: str | None = None, scenes: Iterable[str] | None = None) -> list[KeyframeRecord]:
-        """Keyframes of an official split (``SPLITS``) and/or of the given scene names; both None: all."""
+    def select(self, split: str | None = None, scenes: Iterable[str] | None = None) -> KeyframeTable:
+        """Keyframes of an official split (``SPLITS``) and/or of the given scene names; both None: all.
+
+        Returns a view (a sequence of :class:`KeyframeRecord`) sharing the index's columns.
+        """
         keep = None
         if split is not None:
             if split not in self.splits:
@@ -527,26 +342,6 @@ class NuScenesIndex:
         if scenes is not None:
             names = set(scenes)
             keep = names if keep is None else keep & names
-        return [k for k in self.keyframes if keep is None or k.scene_name in keep]
-
-    # ---- JSON ----
-    def _to_json(self) -> dict:
-        root = Path(self.dataroot)
-        return {
-            "format": CACHE_FORMAT,
-            "dataroot": self.dataroot,
-            "version": self.version,
-            "max_sweeps": self.max_sweeps,
-            "splits": {k: list(v) for k, v in self.splits.items()},
-            "keyframes": [_keyframe_to_json(k, root) for k in self.keyframes],
-        }
-
-    @classmethod
-    def _from_json(cls, d: dict, root: Path) -> NuScenesIndex:
-        return cls(
-            dataroot=str(root),
-            version=d["version"],
-            max_sweeps=int(d["max_sweeps"]),
-            keyframes=tuple(_keyframe_from_json(k, root) for k in d["keyframes"]),
-            splits={k: tuple(v) for k, v in d["splits"].items()},
-        )
+        if keep is None:
+            return self.keyframes
+        return self.keyframes.where(np.array([n in keep for n in self.keyframes.scene_names], dtype=bool))
