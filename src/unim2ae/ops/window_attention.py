@@ -259,9 +259,9 @@ def window_attention_reference(
     ``bias_fn`` is called per window with its unpadded ``(1, k)`` token index.
     """
     _check(q, k, v, plan)
-    out = v.new_zeros(v.shape)
     H = q.shape[1]
     scale = 1.0 / math.sqrt(q.shape[-1])
+    rows, outs = [], []
     for bucket in plan.buckets:
         for row in bucket.token_index:
             idx = row[row >= 0]
@@ -273,5 +273,11 @@ def window_attention_reference(
             attn = torch.softmax(logits, dim=-1)
             if dropout_p > 0:
                 attn = F.dropout(attn, p=dropout_p)
-            out = out.index_copy(0, idx, (attn @ vw).transpose(0, 1))
-    return out
+            rows.append(idx)
+            outs.append((attn @ vw).transpose(0, 1))
+    if not rows:
+        return v.new_zeros(v.shape)
+    order = torch.cat(rows)
+    inverse = torch.empty_like(order)
+    inverse[order] = torch.arange(len(order), device=order.device)
+    return torch.cat(outs)[inverse]
