@@ -1,8 +1,9 @@
 """Index of a nuScenes-format dataroot: one typed record per keyframe, cached on disk.
 
-Built once through ``nuscenes-devkit`` (``NuScenes(version, dataroot)``), then read back from a JSON
-cache keyed by dataroot + version + ``max_sweeps`` and invalidated when any table file of the version
-folder changes (name, size and mtime fingerprint).
+Built once through ``nuscenes-devkit`` (``NuScenes(version, dataroot)``), stored as numpy columns
+(:mod:`unim2ae.data.index_table`) and read back from a pickle-free ``.npz`` cache keyed by
+dataroot + version + ``max_sweeps``, invalidated when any table file of the version folder changes
+(name, size and mtime fingerprint). The records themselves are in :mod:`unim2ae.data.records`.
 
 Frames (a matrix ``a2b`` maps homogeneous points of frame ``a`` to frame ``b``):
 - every point, box and matrix of a keyframe is in its **key LiDAR frame** (LIDAR_TOP at the key time);

@@ -13,6 +13,7 @@ from unim2ae.geometry.transforms import intrinsics_4x4
 
 
 def frozen_array(a, shape: tuple[int, ...]) -> np.ndarray:
+    """A read-only float64 copy of ``a`` reshaped to ``shape`` (records must not be mutated)."""
     out = np.array(a, dtype=np.float64).reshape(shape)
     out.flags.writeable = False
     return out
