@@ -65,6 +65,17 @@ def test_out_of_range_and_nan_rejected_and_crop_is_explicit():
         voxelize(bad, b, GRID)
 
 
+@pytest.mark.parametrize("fn", [voxelize, voxelize_reference])
+def test_points_just_below_the_max_face_stay_in_the_grid(fn):
+    # fp32: (nextafter(50, 0) + 50) / 0.5 rounds to 200.0 although the point is inside the range
+    grid = VoxelGrid((-50.0, -50.0, -5.0, 50.0, 50.0, 3.0), (0.5, 0.5, 4.0))
+    below = torch.nextafter(torch.tensor([50.0, 50.0, 3.0]), torch.zeros(3))
+    pts = torch.stack([below, torch.tensor([49.9, 49.9, 2.0])])
+    v = fn(pts, torch.zeros(2, dtype=torch.long), grid)
+    assert v.point_coords_bzyx.tolist() == [[0, 1, 199, 199], [0, 1, 199, 199]]
+    assert v.num_voxels == 1
+
+
 def test_empty_cloud():
     v = voxelize(torch.zeros(0, 5), torch.zeros(0, dtype=torch.long), GRID)
     assert v.num_voxels == 0 and v.point2voxel.shape == (0,)
