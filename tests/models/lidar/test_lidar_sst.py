@@ -78,3 +78,23 @@ def test_paper_shapes_and_init():
     # xavier-uniform bound sqrt(6 / (fan_in + fan_out))
     w = layer.linear1.weight.detach()
     assert float(w.abs().max()) <= (6 / (128 + 256)) ** 0.5 + 1e-6
+
+
+def test_sst_block_gradcheck_float64():
+    c = _coords(n=40, B=1, seed=4)
+    cfg = dataclasses.replace(CFG, d_model=8, num_heads=2, ffn_dim=8, vfe_channels=(8, 8))
+    enc = SSTEncoder(dataclasses.replace(cfg, encoder_blocks=1)).double()
+    x = torch.randn(len(c), 8, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: enc(t, c), (x,), atol=1e-6)
+
+
+def test_dropout_only_in_training():
+    c = _coords(n=100, seed=5)
+    enc = SSTEncoder(dataclasses.replace(CFG, dropout=0.5))
+    x = torch.randn(len(c), CFG.d_model)
+    enc.eval()
+    with torch.no_grad():
+        assert torch.equal(enc(x, c), enc(x, c))
+    enc.train()
+    with torch.no_grad():
+        assert not torch.allclose(enc(x, c), enc(x, c))
