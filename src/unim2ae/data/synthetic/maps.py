@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from matplotlib.path import Path as MplPath
 from PIL import Image, ImageDraw
 from shapely.geometry import LineString, MultiLineString, Polygon
 from shapely.ops import unary_union
@@ -268,21 +269,34 @@ def rasterize_layers(
         row = (q[:, 0] - x_range[0]) / resolution - 0.5
         return list(zip(col.tolist(), row.tolist()))
 
+    gx = x_range[0] + (np.arange(nx) + 0.5) * resolution
+    gy = y_range[0] + (np.arange(ny) + 0.5) * resolution
     for li, name in enumerate(names):
         if name not in layers:
             raise ValueError(f"unknown map layer {name!r}; have {sorted(layers)}")
-        img = Image.new("L", (ny, nx), 0)
-        draw = ImageDraw.Draw(img)
         if name in LINE_LAYERS:
+            img = Image.new("L", (ny, nx), 0)
+            draw = ImageDraw.Draw(img)
             width = max(1, int(round(line_width / resolution)))
             for line in layers[name]:
                 draw.line(to_px(line), fill=1, width=width)
-        else:
-            for poly in layers[name]:
-                draw.polygon(to_px(poly[0]), fill=1)
-                for hole in poly[1:]:
-                    draw.polygon(to_px(hole), fill=0)
-        out[li] = np.asarray(img, dtype=bool)
+            out[li] = np.asarray(img, dtype=bool)
+            continue
+        for poly in layers[name]:
+            # a cell belongs to a polygon when its centre does (shared edges are not drawn twice)
+            rings = [np.asarray(r, dtype=np.float64) @ g2f[:2, :2].T + g2f[:2, 3] for r in poly]
+            lo, hi = rings[0].min(0), rings[0].max(0)
+            ix = np.flatnonzero((gx >= lo[0]) & (gx <= hi[0]))
+            iy = np.flatnonzero((gy >= lo[1]) & (gy <= hi[1]))
+            if not len(ix) or not len(iy):
+                continue
+            cx, cy = np.meshgrid(gx[ix], gy[iy], indexing="ij")
+            centres = np.stack([cx.ravel(), cy.ravel()], 1)
+            inside = MplPath(rings[0]).contains_points(centres)
+            for hole in rings[1:]:
+                inside &= ~MplPath(hole).contains_points(centres)
+            block = out[li, ix[0] : ix[-1] + 1, iy[0] : iy[-1] + 1]
+            block |= inside.reshape(len(ix), len(iy))
     return out
 
 

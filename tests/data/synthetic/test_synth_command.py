@@ -1,0 +1,97 @@
+"""``unim2ae make-demo-data``: same seed -> byte-identical dataroot; map layers rasterise around a pose."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+from unim2ae.cli import main
+from unim2ae.data.synthetic import load_map_layers, rasterize_layers
+from unim2ae.data.synthetic.maps import MAP_LAYERS
+from unim2ae.geometry.transforms import rigid_matrix
+
+
+def _hashes(root: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and ".unim2ae_cache" not in p.parts
+    }
+
+
+def test_command_rebuild_is_byte_identical(synth_root, synth_cfg, tmp_path, capsys):
+    w, h = synth_cfg.camera.image_size
+    out = tmp_path / "again"
+    argv = [
+        "make-demo-data",
+        str(out),
+        "--scenes",
+        "1",
+        "--samples-per-scene",
+        "2",
+        "--seed",
+        str(synth_cfg.seed),
+        "--image-size",
+        str(w),
+        str(h),
+        "--azimuth-steps",
+        str(synth_cfg.lidar.azimuth_steps),
+        "--quiet",
+    ]
+    assert main(argv) == 0
+    assert "1 scenes, 2 samples, 20 LiDAR sweeps, 12 images" in capsys.readouterr().out
+    a, b = _hashes(synth_root), _hashes(out)
+    assert len(a) > 40
+    assert a == b
+
+
+def test_another_seed_changes_the_data(synth_cfg, tmp_path):
+    w, h = synth_cfg.camera.image_size
+    out = tmp_path / "other"
+    argv = [
+        "make-demo-data",
+        str(out),
+        "--scenes",
+        "1",
+        "--samples-per-scene",
+        "1",
+        "--seed",
+        "7",
+        "--image-size",
+        str(w),
+        str(h),
+        "--azimuth-steps",
+        "64",
+        "--quiet",
+    ]
+    assert main(argv) == 0
+    lidar = sorted((out / "samples" / "LIDAR_TOP").iterdir())
+    assert len(lidar) == 1 and len(list((out / "sweeps" / "LIDAR_TOP").iterdir())) == 9
+    assert np.fromfile(lidar[0], dtype=np.float32).reshape(-1, 5)[:, 4].max() == 31
+
+
+def test_map_layers_rasterise_around_the_ego(synth_root, synth_nusc):
+    sample = synth_nusc.sample[0]
+    sd = synth_nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+    ep = synth_nusc.get("ego_pose", sd["ego_pose_token"])
+    log = synth_nusc.get("log", synth_nusc.get("scene", sample["scene_token"])["log_token"])
+    layers = load_map_layers(synth_root, log["location"])
+    ego2global = rigid_matrix(ep["translation"], ep["rotation"])
+    bev = rasterize_layers(layers, ego2global, (-50.0, 50.0), (-50.0, 50.0), 0.5)
+    assert bev.shape == (len(MAP_LAYERS), 200, 200)
+    named = dict(zip(MAP_LAYERS, bev))
+    assert named["drivable_area"][100, 100]  # the ego stands on the road
+    assert not named["walkway"][100, 100]
+    assert named["drivable_area"].mean() > 0.05 and named["walkway"].any()
+    assert named["road_divider"].any() and named["ped_crossing"].any()
+    # the two only share boundary cells
+    assert (named["drivable_area"] & named["walkway"]).sum() < 0.01 * named["walkway"].sum()
+    # the raster follows the pose: 90 degrees of yaw turns x into y
+    turned = ego2global @ rigid_matrix([0, 0, 0], [np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)])
+    bev_t = rasterize_layers(layers, turned, (-50.0, 50.0), (-50.0, 50.0), 0.5, names=("drivable_area",))[0]
+    assert (np.rot90(bev_t, k=1) == named["drivable_area"]).mean() > 0.97
+    # the devkit semantic prior agrees at the ego position
+    mask = synth_nusc.get("map", log["map_token"])["mask"]
+    assert mask.is_on_mask(ep["translation"][0], ep["translation"][1])
