@@ -59,3 +59,12 @@ def test_centres_inside_their_voxel_and_reference_points():
 def test_in_range_half_open():
     pts = torch.tensor([[-50.0, 0, 0], [50.0, 0, 0], [49.999, 49.999, 2.999], [0, 0, -5.01]])
     assert PAPER.in_range(pts).tolist() == [True, False, True, False]
+
+
+def test_fp32_round_up_at_max_face_stays_in_last_cell():
+    x = torch.tensor([[49.999996, 49.999996, 2.9999998]], dtype=torch.float32)
+    assert bool(PAPER.in_range(x))
+    c = PAPER.coords_xyz(x)
+    assert c.tolist() == [[199, 199, 1]]
+    outside = torch.tensor([[50.0, 0.0, 0.0]])
+    assert PAPER.coords_xyz(outside)[0, 0] == 200  # out of range stays out of range

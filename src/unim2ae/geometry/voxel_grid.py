@@ -79,10 +79,14 @@ class VoxelGrid:
     def coords_xyz(self, xyz: torch.Tensor) -> torch.Tensor:
         """Integer voxel index per point (fp32 math). ``xyz (P, 3)`` -> ``(P, 3)`` int64 in (x, y, z).
 
-        Points outside the range get indices outside ``[0, grid)``; use :meth:`in_range` first.
+        Points outside the range get indices outside ``[0, grid)``; use :meth:`in_range` first. An in-range
+        point just below the max face can round up to index ``n`` in fp32 (``(49.999996 + 50) / 0.5 == 200``);
+        it belongs to the last cell, so in-range points are clamped to ``n - 1``.
         """
         lo, vs = self._tensors(xyz)
-        return torch.floor((xyz.float() - lo) / vs).long()
+        c = torch.floor((xyz.float() - lo) / vs).long()
+        top = torch.tensor(self.grid_size, device=xyz.device) - 1
+        return torch.where(self.in_range(xyz).unsqueeze(-1), torch.minimum(c, top), c)
 
     def coords_bzyx(self, xyz: torch.Tensor, batch_idx: torch.Tensor) -> torch.Tensor:
         """``xyz (P, 3)``, ``batch_idx (P,)`` -> ``(P, 4)`` int64 ``(b, z, y, x)``; range-check first."""

@@ -51,14 +51,6 @@ def _check(xyz: torch.Tensor, batch_idx: torch.Tensor, grid: VoxelGrid) -> None:
         raise ValueError("voxelize: negative batch index")
 
 
-def _clamp_to_grid(coords_bzyx: torch.Tensor, grid: VoxelGrid) -> torch.Tensor:
-    """In-range points just below the max face can round up to index ``n`` in fp32
-    (``(49.999996 + 50) / 0.5 == 200.0``); they belong to the last cell."""
-    X, Y, Z = grid.grid_size
-    hi = torch.tensor([2**62, Z - 1, Y - 1, X - 1], device=coords_bzyx.device)
-    return torch.minimum(coords_bzyx, hi)
-
-
 def crop_to_grid(points: torch.Tensor, batch_idx: torch.Tensor, grid: VoxelGrid) -> tuple[torch.Tensor, torch.Tensor]:
     """Keep the points inside the grid range (an explicit choice of the caller, never implicit).
 
@@ -76,7 +68,7 @@ def voxelize(points: torch.Tensor, batch_idx: torch.Tensor, grid: VoxelGrid) -> 
         batch_idx: ``(P,)`` int64 sample index of each point.
     """
     _check(points, batch_idx, grid)
-    pc = _clamp_to_grid(grid.coords_bzyx(points[:, :3], batch_idx), grid)
+    pc = grid.coords_bzyx(points[:, :3], batch_idx)
     keys = grid.linear_index(pc)
     uniq, inverse, counts = torch.unique(keys, return_inverse=True, return_counts=True)
     return Voxelization(pc, grid.unlinear_index(uniq), inverse, counts)
@@ -91,7 +83,7 @@ def voxelize_reference(points: torch.Tensor, batch_idx: torch.Tensor, grid: Voxe
         # fp32 like the fast path, so boundary points agree
         ix = [int(torch.floor((torch.tensor(p[a], dtype=torch.float32) - lo[a]) / vs[a])) for a in range(3)]
         n = grid.grid_size
-        ix = [min(ix[a], n[a] - 1) for a in range(3)]  # fp32 round-up at the max face (see _clamp_to_grid)
+        ix = [min(ix[a], n[a] - 1) for a in range(3)]  # fp32 round-up at the max face (see VoxelGrid.coords_xyz)
         c = (int(b), ix[2], ix[1], ix[0])
         point_coords.append(c)
         cells[c] = cells.get(c, 0) + 1
