@@ -1,0 +1,310 @@
+"""Multi-level deformable attention sampling, for 2-D feature maps and 3-D volumes (one op).
+
+Per query ``q``, head ``h``: ``out[q, h] = sum_{l, k} A[q, h, l, k] * value_l(loc[q, h, l, k])`` where
+``value_l(.)`` is bilinear (2-D) or trilinear (3-D) interpolation with zero padding and the
+``align_corners=False`` convention of ``F.grid_sample`` (a normalised coordinate ``t in [0, 1]``
+lands at pixel position ``t * size - 0.5``; pixel ``i`` covers ``[i, i + 1)``).
+
+Conventions (those of ``grid_sample``, so the reference is a direct call):
+- ``spatial_shapes[l]`` is a level's size, slowest axis first: ``(H, W)`` or ``(D, H, W)``; the level's
+  values are flattened in that row-major order (``index = (d * H + y) * W + x``).
+- ``sampling_locations[..., :]`` are normalised coordinates, fastest axis first: ``(x, y)`` or
+  ``(x, y, z)`` with ``x`` along ``W``. A ``[B, C, X, Y, Z]`` volume is therefore passed as
+  ``value[b, (z*Y + y)*X + x]`` with shape ``(Z, Y, X)``.
+
+Axis names: ``B`` batch, ``S`` flattened keys over all levels, ``Q`` queries, ``H`` heads (``Dh`` per
+head), ``Lv`` levels, ``K`` points per level, ``d`` spatial dims (2 or 3).
+
+Two implementations, same signature, selected by ``impl`` in :func:`deform_attn`:
+- ``"reference"``: one ``grid_sample`` per level (readable; what the official MSDA does).
+- ``"gather"``: explicit gather of the ``2**d`` corner rows of a head-major flattened value tensor,
+  weighted by (attention x interpolation weight) and reduced with ``bmm``; a custom autograd
+  Function with its own backward (scatter-add into the value gradient), processed in query chunks so
+  the corner tensor never exceeds ``chunk_bytes``. Nothing ``[B*H, Dh, Q, K]``-sized per level is kept.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+
+Impl = Literal["auto", "reference", "gather"]
+DEFAULT_CHUNK_BYTES = 64 * 2**20
+
+
+def _check(value, spatial_shapes, level_start, sampling_locations, attention_weights) -> None:
+    if value.dim() != 4:
+        raise ValueError(f"deform_attn: value must be (B, S, H, Dh), got {tuple(value.shape)}")
+    B, S, H, _ = value.shape
+    if spatial_shapes.dim() != 2 or spatial_shapes.shape[1] not in (2, 3):
+        raise ValueError(f"deform_attn: spatial_shapes must be (Lv, 2|3), got {tuple(spatial_shapes.shape)}")
+    Lv, d = spatial_shapes.shape
+    if level_start.shape != (Lv,):
+        raise ValueError(f"deform_attn: level_start must be ({Lv},), got {tuple(level_start.shape)}")
+    sizes = spatial_shapes.prod(1)
+    if int(sizes.sum()) != S:
+        raise ValueError(f"deform_attn: levels hold {int(sizes.sum())} keys but value has S={S}")
+    starts = torch.cat([sizes.new_zeros(1), sizes.cumsum(0)[:-1]])
+    if not torch.equal(starts.cpu(), level_start.cpu().long()):
+        raise ValueError(f"deform_attn: level_start {level_start.tolist()} != cumulative sizes {starts.tolist()}")
+    if sampling_locations.dim() != 6 or sampling_locations.shape[0] != B or sampling_locations.shape[2:4] != (H, Lv):
+        raise ValueError(
+            f"deform_attn: sampling_locations must be (B={B}, Q, H={H}, Lv={Lv}, K, {d}), "
+            f"got {tuple(sampling_locations.shape)}"
+        )
+    if sampling_locations.shape[-1] != d:
+        raise ValueError(f"deform_attn: {d}-D levels need {d} coordinates, got {sampling_locations.shape[-1]}")
+    if attention_weights.shape != sampling_locations.shape[:-1]:
+        raise ValueError(
+            f"deform_attn: attention_weights {tuple(attention_weights.shape)} must match "
+            f"sampling_locations[..., 0] {tuple(sampling_locations.shape[:-1])}"
+        )
+
+
+def deform_attn_reference(
+    value: torch.Tensor,
+    spatial_shapes: torch.Tensor,
+    level_start: torch.Tensor,
+    sampling_locations: torch.Tensor,
+    attention_weights: torch.Tensor,
+) -> torch.Tensor:
+    """Readable reference: ``grid_sample`` per level, then the attention-weighted sum.
+
+    Args:
+        value: ``(B, S, H, Dh)`` keys of all levels, flattened and concatenated.
+        spatial_shapes: ``(Lv, d)`` int64, ``(H, W)`` or ``(D, H, W)`` per level.
+        level_start: ``(Lv,)`` int64 offset of each level in ``S``.
+        sampling_locations: ``(B, Q, H, Lv, K, d)`` normalised ``[0, 1]``, ``(x, y[, z])``.
+        attention_weights: ``(B, Q, H, Lv, K)`` (already softmax-normalised by the caller).
+    Returns:
+        ``(B, Q, H * Dh)``.
+    """
+    _check(value, spatial_shapes, level_start, sampling_locations, attention_weights)
+    B, S, H, Dh = value.shape
+    _, Q, _, Lv, K, d = sampling_locations.shape
+    grids = 2.0 * sampling_locations - 1.0  # grid_sample wants [-1, 1]
+    sampled = []
+    for lvl, shape in enumerate(spatial_shapes.tolist()):
+        start, n = int(level_start[lvl]), int(torch.tensor(shape).prod())
+        # (B, n, H, Dh) -> (B*H, Dh, *shape)
+        v = value[:, start : start + n].permute(0, 2, 3, 1).reshape(B * H, Dh, *shape)
+        g = grids[:, :, :, lvl].transpose(1, 2).reshape(B * H, Q, K, d)  # (B*H, Q, K, d)
+        if d == 3:
+            g = g.unsqueeze(3)  # (B*H, Q, K, 1, 3)
+        s = F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False)
+        sampled.append(s.reshape(B * H, Dh, Q, K))
+    stacked = torch.stack(sampled, dim=3)  # (B*H, Dh, Q, Lv, K)
+    w = attention_weights.transpose(1, 2).reshape(B * H, 1, Q, Lv, K)
+    out = (stacked * w).sum(dim=(3, 4))  # (B*H, Dh, Q)
+    return out.view(B, H, Dh, Q).permute(0, 3, 1, 2).reshape(B, Q, H * Dh)
+
+
+# ---- gather fast path ----------------------------------------------------------------------------
+
+
+@dataclass
+class _Corners:
+    """Bilinear/trilinear corners of a chunk of samples, stored corner-major per row.
+
+    ``R = n*H`` rows (query, head); ``M = Lv*K`` samples per row; ``C = 2**d`` corners. Inside a row the
+    order of the ``C*M`` (corner, sample) terms does not matter to ``embedding_bag``, so corners are
+    kept as contiguous ``(R, M)`` planes, which keeps every elementwise op a plain vector loop.
+    """
+
+    idx: torch.Tensor  # (R, C*M) int64 rows of the head-major flat value
+    w: torch.Tensor  # (R, C*M) interpolation weight (0 where the corner is padding)
+    axis_w: list  # d x [w_corner0, w_corner1], each (R, M)
+    axis_dw: list  # d x [dw0, dw1]: derivatives of axis_w w.r.t. the normalised coordinate
+
+    @property
+    def corner_bits(self) -> list[tuple[int, ...]]:
+        return list(itertools.product((0, 1), repeat=len(self.axis_w)))
+
+
+def _corner_terms(loc: torch.Tensor, shapes: torch.Tensor, starts: torch.Tensor, head_base: torch.Tensor) -> _Corners:
+    """Corner indices and weights: per axis ``i0 = floor(p)``, ``i0 + 1`` (``p = t * size - 0.5``), weights
+    ``1 - f``, ``f``; out-of-range corners get weight 0 and a clamped (harmless) index.
+
+    Args:
+        loc: ``(n, H, Lv, K, d)`` normalised locations, ``(x, y[, z])``.
+        shapes: ``(Lv, d)`` sizes slowest-first; starts ``(Lv,)``; head_base ``(n, H)`` = ``(b*H + h) * S``.
+    """
+    n, H, Lv, K, d = loc.shape
+    R, M = n * H, Lv * K
+    planes = loc.reshape(R, Lv, K, d).permute(3, 0, 1, 2)  # (d, R, Lv, K)
+    sizes = shapes.flip(1).t()  # (d, Lv) int64, (x, y, z) order
+    strides = torch.cumprod(torch.cat([torch.ones_like(sizes[:1]), sizes[:-1]], 0), 0)
+    offset = head_base.reshape(R, 1, 1) + starts.view(1, Lv, 1)
+    axis_w, axis_dw, axis_idx = [], [], []
+    for a in range(d):
+        size = sizes[a].view(1, Lv, 1)
+        size_f = size.to(loc.dtype)
+        pos = planes[a] * size_f - 0.5
+        i0f = torch.floor(pos)
+        frac = pos - i0f
+        i0 = i0f.long()
+        v0 = ((i0 >= 0) & (i0 < size)).to(loc.dtype)
+        v1 = ((i0 >= -1) & (i0 < size - 1)).to(loc.dtype)
+        axis_w.append([((1.0 - frac) * v0).reshape(R, M), (frac * v1).reshape(R, M)])
+        axis_dw.append([(-size_f * v0).reshape(R, M), (size_f * v1).reshape(R, M)])
+        st = strides[a].view(1, Lv, 1)
+        axis_idx.append([(i0.clamp(0, None).minimum(size - 1) * st), ((i0 + 1).clamp(0, None).minimum(size - 1) * st)])
+    idx, w = [], []
+    for bits in itertools.product((0, 1), repeat=d):
+        i = offset.expand(R, Lv, K)
+        wc = axis_w[0][bits[0]]
+        for a, c in enumerate(bits):
+            i = i + axis_idx[a][c]
+            if a:
+                wc = wc * axis_w[a][c]
+        idx.append(i.reshape(R, M))
+        w.append(wc)
+    return _Corners(torch.cat(idx, 1), torch.cat(w, 1), axis_w, axis_dw)
+
+
+def _location_grad(corners: _Corners, g: torch.Tensor) -> torch.Tensor:
+    """``sum_c g_c * d w_c / d t_a`` for each axis ``a`` (``w_c = prod_e axis_w[e][c_e]``).
+
+    Args: g ``(R, C*M)`` corner-major (gradient w.r.t. each corner's combined weight). Returns ``(R, M, d)``.
+    """
+    d = len(corners.axis_w)
+    g = g.view(g.shape[0], 2**d, -1)
+    out = []
+    for a in range(d):
+        acc = 0
+        for k, bits in enumerate(corners.corner_bits):
+            t = g[:, k] * corners.axis_dw[a][bits[a]]
+            for e, c in enumerate(bits):
+                if e != a:
+                    t = t * corners.axis_w[e][c]
+            acc = acc + t
+        out.append(acc)
+    return torch.stack(out, -1)
+
+
+def _chunks(B: int, Q: int, H: int, J: int, Dh: int, elem: int, chunk_bytes: int):
+    """Yield ``(b, q0, q1)`` query ranges so the per-chunk ``(n*H*J, Dh)`` scatter tensor stays under budget."""
+    per_query = max(1, H * J * Dh * elem)
+    step = max(1, chunk_bytes // per_query)
+    for b in range(B):
+        for q0 in range(0, Q, step):
+            yield b, q0, min(Q, q0 + step)
+
+
+def _corner_dots(idx: torch.Tensor, flat_v: torch.Tensor, go: torch.Tensor) -> torch.Tensor:
+    """``<go[r], flat_v[idx[r, j]]>`` for every ``(r, j)`` without materialising the gathered rows.
+
+    This is exactly ``embedding_bag``'s per-sample-weight gradient (a fused kernel); called directly
+    so the bag sums are not recomputed. ``idx (R, J)``, ``go (R, Dh)`` -> ``(R, J)``.
+    """
+    R, J = idx.shape
+    flat_idx = idx.reshape(-1)
+    offsets = torch.arange(0, R * J, J, device=idx.device, dtype=idx.dtype)
+    offset2bag = torch.arange(R, device=idx.device, dtype=idx.dtype).repeat_interleave(J)
+    out = torch.ops.aten._embedding_bag_per_sample_weights_backward(go, flat_v, flat_idx, offsets, offset2bag, 0)
+    return out.view(R, J)
+
+
+class _GatherDeformAttn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, value, spatial_shapes, level_start, loc, attn, chunk_bytes):
+        B, S, H, Dh = value.shape
+        _, Q, _, Lv, K, d = loc.shape
+        C, M = 2**d, Lv * K
+        flat_v = value.permute(0, 2, 1, 3).reshape(B * H * S, Dh)  # head-major rows
+        out = value.new_empty(B, Q, H, Dh)
+        heads = torch.arange(H, device=value.device)
+        for b, q0, q1 in _chunks(B, Q, H, C * M, Dh, value.element_size(), chunk_bytes):
+            n = q1 - q0
+            base = ((b * H + heads) * S).expand(n, H)
+            cs = _corner_terms(loc[b, q0:q1], spatial_shapes, level_start, base)
+            wt = (cs.w.view(n * H, C, M) * attn[b, q0:q1].reshape(n * H, 1, M)).view(n * H, C * M)
+            # fused gather + weighted sum, no (n*H, C*M, Dh) intermediate
+            out[b, q0:q1] = F.embedding_bag(cs.idx, flat_v, per_sample_weights=wt, mode="sum").view(n, H, Dh)
+        ctx.save_for_backward(value, spatial_shapes, level_start, loc, attn)
+        ctx.chunk_bytes = chunk_bytes
+        return out.reshape(B, Q, H * Dh)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        value, spatial_shapes, level_start, loc, attn = ctx.saved_tensors
+        B, S, H, Dh = value.shape
+        _, Q, _, Lv, K, d = loc.shape
+        C, M = 2**d, Lv * K
+        need_v, _, _, need_loc, need_attn, _ = ctx.needs_input_grad
+        flat_v = value.permute(0, 2, 1, 3).reshape(B * H * S, Dh)
+        grad_out = grad_out.reshape(B, Q, H, Dh)
+        grad_flat = torch.zeros_like(flat_v) if need_v else None
+        grad_loc = torch.zeros_like(loc) if need_loc else None
+        grad_attn = torch.zeros_like(attn) if need_attn else None
+        heads = torch.arange(H, device=value.device)
+        for b, q0, q1 in _chunks(B, Q, H, C * M, Dh, value.element_size(), ctx.chunk_bytes):
+            n, R = q1 - q0, (q1 - q0) * H
+            base = ((b * H + heads) * S).expand(n, H)
+            cs = _corner_terms(loc[b, q0:q1], spatial_shapes, level_start, base)
+            a = attn[b, q0:q1].reshape(R, 1, M)
+            go = grad_out[b, q0:q1].reshape(R, Dh)
+            if need_v:
+                wt = (cs.w.view(R, C, M) * a).view(R, C * M)
+                grad_flat.index_add_(0, cs.idx.view(-1), (wt[..., None] * go[:, None, :]).view(-1, Dh))
+            if need_loc or need_attn:
+                gdot = _corner_dots(cs.idx, flat_v, go)  # (R, C*M): <grad_out, corner value>
+                if need_attn:
+                    grad_attn[b, q0:q1] = (gdot * cs.w).view(R, C, M).sum(1).view(n, H, Lv, K)
+                if need_loc:
+                    g = _location_grad(cs, gdot) * a.view(R, M, 1)  # (R, M, d)
+                    grad_loc[b, q0:q1] = g.view(n, H, Lv, K, d)
+        grad_value = grad_flat.view(B, H, S, Dh).permute(0, 2, 1, 3) if need_v else None
+        return grad_value, None, None, grad_loc, grad_attn, None
+
+
+def deform_attn_gather(
+    value: torch.Tensor,
+    spatial_shapes: torch.Tensor,
+    level_start: torch.Tensor,
+    sampling_locations: torch.Tensor,
+    attention_weights: torch.Tensor,
+    chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+) -> torch.Tensor:
+    """Fast path, same signature and result as :func:`deform_attn_reference` (see module doc)."""
+    _check(value, spatial_shapes, level_start, sampling_locations, attention_weights)
+    dtype = torch.promote_types(value.dtype, sampling_locations.dtype)
+    return _GatherDeformAttn.apply(
+        value.to(dtype).contiguous(),
+        spatial_shapes.long().to(value.device),
+        level_start.long().to(value.device),
+        sampling_locations.to(dtype).contiguous(),
+        attention_weights.to(dtype).contiguous(),
+        int(chunk_bytes),
+    )
+
+
+def deform_attn(
+    value: torch.Tensor,
+    spatial_shapes: torch.Tensor,
+    level_start: torch.Tensor,
+    sampling_locations: torch.Tensor,
+    attention_weights: torch.Tensor,
+    impl: Impl = "auto",
+) -> torch.Tensor:
+    """Multi-level deformable attention sampling; ``impl`` picks the implementation (the one place).
+
+    ``"auto"`` = ``"gather"`` (faster and lighter on CPU; see ``benchmarks/deform_attn.py``).
+    Shapes as in :func:`deform_attn_reference`; returns ``(B, Q, H * Dh)``.
+    """
+    if impl == "reference":
+        return deform_attn_reference(value, spatial_shapes, level_start, sampling_locations, attention_weights)
+    if impl in ("auto", "gather"):
+        return deform_attn_gather(value, spatial_shapes, level_start, sampling_locations, attention_weights)
+    raise ValueError(f"deform_attn: unknown impl {impl!r}; use 'auto', 'reference' or 'gather'")
+
+
+def level_starts(spatial_shapes: torch.Tensor) -> torch.Tensor:
+    """``(Lv, d)`` sizes -> ``(Lv,)`` offsets of each level in the flattened key axis."""
+    sizes = spatial_shapes.long().prod(1)
+    return torch.cat([sizes.new_zeros(1), sizes.cumsum(0)[:-1]])

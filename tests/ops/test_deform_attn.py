@@ -1,0 +1,125 @@
+"""Deformable attention: reference vs gather fast path vs a hand-written brute force."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import pytest
+import torch
+
+from unim2ae.ops.deform_attn import (
+    deform_attn,
+    deform_attn_gather,
+    deform_attn_reference,
+    level_starts,
+)
+
+SHAPES = {2: [(3, 5), (2, 3)], 3: [(2, 3, 4), (1, 2, 3)]}
+
+
+def _inputs(d: int, B=2, Q=5, H=2, Dh=3, K=2, dtype=torch.float32, spread=0.3):
+    shapes = torch.tensor(SHAPES[d])
+    starts = level_starts(shapes)
+    S = int(shapes.prod(1).sum())
+    Lv = shapes.shape[0]
+    value = torch.randn(B, S, H, Dh, dtype=dtype)
+    # locations partly outside [0, 1] to exercise zero padding
+    loc = (torch.rand(B, Q, H, Lv, K, d, dtype=dtype) * (1 + 2 * spread) - spread)
+    attn = torch.softmax(torch.randn(B, Q, H, Lv * K, dtype=dtype), -1).view(B, Q, H, Lv, K)
+    return value, shapes, starts, loc, attn
+
+
+def _brute_force(value, shapes, starts, loc, attn):
+    """Python loops: interpolate each sample from its 2**d corners by hand (align_corners=False, zeros)."""
+    B, S, H, Dh = value.shape
+    _, Q, _, Lv, K, d = loc.shape
+    out = torch.zeros(B, Q, H, Dh, dtype=value.dtype)
+    for b, q, h, lvl, k in itertools.product(range(B), range(Q), range(H), range(Lv), range(K)):
+        size_slow_first = shapes[lvl].tolist()
+        size_xyz = size_slow_first[::-1]
+        pos = [float(loc[b, q, h, lvl, k, a]) * size_xyz[a] - 0.5 for a in range(d)]
+        lo = [math.floor(p) for p in pos]
+        acc = torch.zeros(Dh, dtype=value.dtype)
+        for corner in itertools.product((0, 1), repeat=d):
+            ic = [lo[a] + corner[a] for a in range(d)]
+            if any(i < 0 or i >= size_xyz[a] for a, i in enumerate(ic)):
+                continue
+            w = 1.0
+            for a in range(d):
+                f = pos[a] - lo[a]
+                w *= f if corner[a] else 1.0 - f
+            flat = 0
+            for a in reversed(range(d)):  # slowest axis first: z, y, x
+                flat = flat * size_xyz[a] + ic[a]
+            acc += w * value[b, int(starts[lvl]) + flat, h]
+        out[b, q, h] += attn[b, q, h, lvl, k] * acc
+    return out.reshape(B, Q, H * Dh)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("fn", [deform_attn_reference, deform_attn_gather])
+def test_matches_brute_force(d, fn):
+    value, shapes, starts, loc, attn = _inputs(d, dtype=torch.float64)
+    torch.testing.assert_close(fn(value, shapes, starts, loc, attn), _brute_force(value, shapes, starts, loc, attn))
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_gather_matches_reference_outputs_and_grads(d):
+    value, shapes, starts, loc, attn = _inputs(d, B=2, Q=7, H=3, Dh=4, K=3)
+    grads = []
+    for fn in (deform_attn_reference, deform_attn_gather):
+        v, lc, a = (t.clone().requires_grad_(True) for t in (value, loc, attn))
+        out = fn(v, shapes, starts, lc, a)
+        w = torch.randn(out.shape, generator=torch.Generator().manual_seed(1))
+        (out * w).sum().backward()
+        grads.append((out.detach(), v.grad, lc.grad, a.grad))
+    for r, g in zip(*grads):
+        torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-5)
+
+
+def test_gather_chunking_does_not_change_result():
+    value, shapes, starts, loc, attn = _inputs(3, B=2, Q=9)
+    whole = deform_attn_gather(value, shapes, starts, loc, attn)
+    tiny_chunks = deform_attn_gather(value, shapes, starts, loc, attn, chunk_bytes=1)  # one query per chunk
+    torch.testing.assert_close(whole, tiny_chunks)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("fn", [deform_attn_reference, deform_attn_gather])
+def test_gradcheck_float64(d, fn):
+    value, shapes, starts, loc, attn = _inputs(d, B=1, Q=2, H=2, Dh=2, K=2, dtype=torch.float64, spread=0.2)
+    # keep samples away from integer pixel positions, where bilinear weights have kinks
+    size_xyz = shapes.flip(1).double()
+    pos = loc * size_xyz[None, None, None, :, None, :] - 0.5
+    loc = loc + (0.5 - (pos - pos.floor())) * 0.5 / size_xyz[None, None, None, :, None, :]
+    inputs = tuple(t.requires_grad_(True) for t in (value, loc, attn))
+    assert torch.autograd.gradcheck(lambda v, lc, a: fn(v, shapes, starts, lc, a), inputs, eps=1e-6, atol=1e-5)
+
+
+def test_value_outside_is_zero_and_weights_are_linear():
+    value, shapes, starts, loc, attn = _inputs(2)
+    far = torch.full_like(loc, 3.0)  # every corner outside: zero padding
+    assert deform_attn_gather(value, shapes, starts, far, attn).abs().max() == 0
+    out1 = deform_attn_gather(value, shapes, starts, loc, attn)
+    out2 = deform_attn_gather(value, shapes, starts, loc, 2 * attn)
+    torch.testing.assert_close(out2, 2 * out1)
+
+
+def test_pixel_centre_returns_that_pixel():
+    shapes = torch.tensor([[2, 3, 4]])  # D, H, W
+    value = torch.randn(1, 24, 1, 2)
+    z, y, x = 1, 2, 3
+    loc = torch.tensor([(x + 0.5) / 4, (y + 0.5) / 3, (z + 0.5) / 2]).view(1, 1, 1, 1, 1, 3)
+    out = deform_attn(value, shapes, level_starts(shapes), loc, torch.ones(1, 1, 1, 1, 1))
+    torch.testing.assert_close(out[0, 0], value[0, (z * 3 + y) * 4 + x, 0])
+
+
+def test_bad_shapes_are_rejected():
+    value, shapes, starts, loc, attn = _inputs(2)
+    with pytest.raises(ValueError, match="S="):
+        deform_attn(value[:, 1:], shapes, starts, loc, attn)
+    with pytest.raises(ValueError, match="coordinates"):
+        deform_attn(value, shapes, starts, loc[..., :1].expand(*loc.shape[:-1], 3), attn)
+    with pytest.raises(ValueError, match="impl"):
+        deform_attn(value, shapes, starts, loc, attn, impl="cuda")
