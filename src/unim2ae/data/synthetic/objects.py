@@ -147,7 +147,7 @@ def build_parts(rng: np.random.Generator, name: str, lwh: tuple[float, float, fl
         skin = _SKIN[rng.integers(len(_SKIN))]
         span = z1 - z0
         if with_legs:
-            cyl(x, y, 0.7 * r, z0, z0 + 0.47 * span, pants, 20)
+            cyl(x, y, 0.75 * r, z0, z0 + 0.47 * span, pants, 20)
         cyl(x, y, r, z0 + (0.47 if with_legs else 0.0) * span, z0 + 0.84 * span, shirt, 25)
         cyl(x, y, min(0.11, 0.6 * r), z0 + 0.86 * span, z1, skin, 20)
 
@@ -177,7 +177,7 @@ def build_parts(rng: np.random.Generator, name: str, lwh: tuple[float, float, fl
         box(0.1 * l, hl - 0.1 * l, -0.2 * hw, 0.2 * hw, zb + 0.6 * hh, zb + 0.75 * hh, yellow, 35)
         box(hl - 0.1 * l, hl, -0.9 * hw, 0.9 * hw, zb, zb + 0.45 * hh, DARK, 10)
     elif name == "pedestrian":
-        person(0.0, 0.0, min(hl, hw), zb, zt)
+        person(0.0, 0.0, 0.62 * min(hl, hw), zb, zt)
     elif name in CYCLES:
         dia = 0.66 if name == "bicycle" else 0.6
         frame_top = zt - (RIDER_HEIGHT if rider else 0.0)

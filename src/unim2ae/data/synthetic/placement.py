@@ -35,6 +35,7 @@ def obb_overlap(c1, h1, y1, c2, h2, y2) -> np.ndarray:
     v2 = np.stack([-np.sin(y2), np.cos(y2)], -1)
     d = c2 - c1
     sep = np.zeros(np.broadcast_shapes(d.shape[:-1], u1.shape[:-1], u2.shape[:-1]), dtype=bool)
+
     def proj(u, v, h, a):
         return h[..., 0] * np.abs((u * a).sum(-1)) + h[..., 1] * np.abs((v * a).sum(-1))
 

@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 from PIL import Image
 
 from unim2ae.data.synthetic.camera import render
@@ -258,9 +260,24 @@ def write_scene(
     )
 
 
+@contextmanager
+def _single_threaded():
+    """The ray casting is many small tensor ops: one thread is faster than a contended pool."""
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(prev)
+
+
 def write_dataset(out: Path, cfg: SyntheticConfig, progress: Callable[[str], None] | None = None) -> DatasetSummary:
     """Write ``cfg.scenes`` scenes under ``out`` as a nuScenes ``cfg.version`` dataroot."""
-    out = Path(out)
+    with _single_threaded():
+        return _write_dataset(Path(out), cfg, progress)
+
+
+def _write_dataset(out: Path, cfg: SyntheticConfig, progress: Callable[[str], None] | None) -> DatasetSummary:
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"{out}: exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
