@@ -4,7 +4,7 @@ HELP = "write a synthetic driving dataset in the nuScenes format (v1.0-mini tabl
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("out", help="output dataroot (created; existing files are overwritten)")
+    parser.add_argument("out", help="output dataroot (created if missing)")
     parser.add_argument("--scenes", type=int, default=2, help="number of scenes (default 2)")
     parser.add_argument("--samples-per-scene", type=int, default=10, help="keyframes per scene (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="world seed; the same seed gives identical files")
@@ -17,6 +17,9 @@ def add_arguments(parser) -> None:
         help="camera image size (default 1600 900; the demo uses 800 450); intrinsics are scaled to match",
     )
     parser.add_argument("--azimuth-steps", type=int, default=None, help="LiDAR azimuth steps per sweep (default 1084)")
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace a dataset already in OUT (its tables, samples, sweeps, maps)"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -32,7 +35,11 @@ def run(args) -> int:
         scenes=args.scenes, samples_per_scene=args.samples_per_scene, seed=args.seed, camera=camera, lidar=lidar
     )
     start = time.perf_counter()
-    summary = write_dataset(Path(args.out), cfg, progress=None if args.quiet else print)
+    try:
+        summary = write_dataset(Path(args.out), cfg, progress=None if args.quiet else print, overwrite=args.overwrite)
+    except (FileExistsError, NotADirectoryError) as e:
+        print(f"make-demo-data: {e}")
+        return 1
     print(
         f"wrote {args.out}: {summary.scenes} scenes, {summary.samples} samples, {summary.sweeps} LiDAR sweeps, "
         f"{summary.images} images, {summary.annotations} annotations in {time.perf_counter() - start:.1f} s"

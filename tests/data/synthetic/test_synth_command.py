@@ -95,3 +95,28 @@ def test_map_layers_rasterise_around_the_ego(synth_root, synth_nusc):
     # the devkit semantic prior agrees at the ego position
     mask = synth_nusc.get("map", log["map_token"])["mask"]
     assert mask.is_on_mask(ep["translation"][0], ep["translation"][1])
+
+
+def test_existing_dataset_is_refused_unless_overwrite(tmp_path, capsys):
+    out = tmp_path / "ds"
+    argv = [
+        "make-demo-data",
+        str(out),
+        "--scenes",
+        "1",
+        "--samples-per-scene",
+        "1",
+        "--image-size",
+        "32",
+        "18",
+        "--azimuth-steps",
+        "32",
+        "--quiet",
+    ]
+    assert main(argv) == 0
+    stale = out / "samples" / "LIDAR_TOP" / "stale.pcd.bin"
+    stale.write_bytes(b"")
+    assert main(argv) == 1
+    assert "already there" in capsys.readouterr().out
+    assert main([*argv, "--overwrite"]) == 0
+    assert not stale.exists() and (out / "v1.0-mini" / "sample.json").is_file()

@@ -206,3 +206,20 @@ def test_check_data_passes(synth_root, capsys):
 
     assert main(["check-data", str(synth_root), "--no-cache"]) == 0
     assert "check-data: OK" in capsys.readouterr().out
+
+
+def test_annotated_motion_matches_the_world(synth_nusc, world):
+    """Devkit velocities (from consecutive annotations) equal the objects' simulated speeds."""
+    order = [i["token"] for i in synth_nusc.instance]
+    checked = 0
+    for ann in synth_nusc.sample_annotation:
+        obj = world.objects[order.index(ann["instance_token"])]
+        v = np.linalg.norm(synth_nusc.box_velocity(ann["token"])[:2])
+        traj = obj.trajectory
+        speed = traj.speed if traj.kind == "path" else float(np.hypot(traj.vx, traj.vy))
+        if not traj.moving:
+            assert v < 1e-6
+            continue
+        assert abs(v - speed) <= 0.05 * speed + 1e-3, (obj.name, v, speed)
+        checked += 1
+    assert checked >= 10

@@ -204,6 +204,10 @@ class _Placer:
         lwh = lwh or sample_size(self.rng, name)
         if name in ("bicycle", "motorcycle") and rider:
             lwh = (lwh[0], lwh[1], round(lwh[2] + RIDER_HEIGHT, 3))
+        if traj.kind == "path":
+            s_all = traj.s0 + traj.direction * traj.speed * self.times
+            if s_all.min() < 1.0 or s_all.max() > self.layout.streets[traj.street].line.length - 1.0:
+                return False  # would run off the end of its street during the scene
         x, y, yaw = pose_at(traj, self.layout, self.times if traj.moving else 0.0)
         c = np.stack([np.atleast_1d(x), np.atleast_1d(y)], 1)
         if not self.occ.free(c, (lwh[0] / 2, lwh[1] / 2), yaw):

@@ -9,6 +9,7 @@ tables, so the tables are exactly the truth of the sensor data.
 from __future__ import annotations
 
 import json
+import shutil
 from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -271,10 +272,28 @@ def _single_threaded():
         torch.set_num_threads(prev)
 
 
-def write_dataset(out: Path, cfg: SyntheticConfig, progress: Callable[[str], None] | None = None) -> DatasetSummary:
-    """Write ``cfg.scenes`` scenes under ``out`` as a nuScenes ``cfg.version`` dataroot."""
+OUTPUT_DIRS = ("samples", "sweeps", "maps")
+
+
+def write_dataset(
+    out: Path, cfg: SyntheticConfig, progress: Callable[[str], None] | None = None, overwrite: bool = False
+) -> DatasetSummary:
+    """Write ``cfg.scenes`` scenes under ``out`` as a nuScenes ``cfg.version`` dataroot.
+
+    An existing dataroot (``out/<version>`` present) is refused unless ``overwrite``, which first
+    removes ``out/<version>``, ``out/samples``, ``out/sweeps`` and ``out/maps`` (nothing else).
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"{out}: exists and is not a directory")
+    if (out / cfg.version).exists():
+        if not overwrite:
+            raise FileExistsError(f"{out / cfg.version}: a dataset is already there (use overwrite / --overwrite)")
+        for name in (cfg.version, *OUTPUT_DIRS):
+            if (out / name).is_dir():
+                shutil.rmtree(out / name)
     with _single_threaded():
-        return _write_dataset(Path(out), cfg, progress)
+        return _write_dataset(out, cfg, progress)
 
 
 def _write_dataset(out: Path, cfg: SyntheticConfig, progress: Callable[[str], None] | None) -> DatasetSummary:
