@@ -23,6 +23,7 @@ from unim2ae.data.synthetic.materials import (
     value_noise,
 )
 from unim2ae.data.synthetic.raycast import GROUND, MISS, Hits, Primitives, cast, clip_edges_near, primitive_corners
+from unim2ae.data.synthetic.shadows import shadow_lookup
 from unim2ae.data.synthetic.world import World
 
 
@@ -36,6 +37,7 @@ class CameraFrame:
     silhouette: dict[int, int]  # body -> pixels where any of its primitives is hit (occluded or not)
 
 
+AMBIENT = 0.55  # light where the sun does not reach (shadowed ground, faces turned away)
 NEAR = 0.05  # metres; the near plane used to clip primitives when bounding their pixels
 
 
@@ -87,7 +89,9 @@ def camera_rects(
     return rects
 
 
-def _shade(world: World, hits: Hits, origin: np.ndarray, prims_half: np.ndarray) -> np.ndarray:
+def _shade(
+    world: World, hits: Hits, origin: np.ndarray, prims_half: np.ndarray, shadows: list[np.ndarray]
+) -> np.ndarray:
     """Linear RGB ``(N, 3)`` of every ray."""
     pal = world.palette
     t = hits.t.numpy()
@@ -100,7 +104,7 @@ def _shade(world: World, hits: Hits, origin: np.ndarray, prims_half: np.ndarray)
     up = np.clip(dirs[sky, 2], 0, 1)[:, None]
     rgb[sky] = (1 - up**0.6) * pal.sky_horizon + up**0.6 * pal.sky_zenith
     sun = pal.sun.astype(np.float32)
-    light = 0.55 + 0.45 * np.clip(normal @ sun, 0, 1)
+    light = AMBIENT + (1 - AMBIENT) * np.clip(normal @ sun, 0, 1)
 
     g = prim == GROUND
     if g.any():
@@ -113,7 +117,8 @@ def _shade(world: World, hits: Hits, origin: np.ndarray, prims_half: np.ndarray)
         col *= np.where(rough, 0.8 + 0.25 * fine + 0.15 * coarse, 0.95 + 0.08 * fine)[:, None]
         tiles = (mat == SIDEWALK) & ((np.mod(p[:, 0], 1.2) < 0.05) | (np.mod(p[:, 1], 1.2) < 0.05))
         col[tiles] *= 0.8
-        rgb[g] = col * light[g, None]
+        in_shadow = shadow_lookup(shadows, p[:, 0], p[:, 1], origin)
+        rgb[g] = col * np.where(in_shadow, AMBIENT, light[g])[:, None]
     o = prim >= 0
     if o.any():
         pi = prim[o]
@@ -141,7 +146,7 @@ def render(
     hits = cast(dirs, (h, w), rects, cam2global, prims, far)
     cyl_half = np.stack([prims.cyl_radius, prims.cyl_radius, 0.5 * (prims.cyl_z[:, 1] - prims.cyl_z[:, 0])], 1)
     prims_half = np.concatenate([prims.box_half, cyl_half.reshape(-1, 3)]).astype(np.float32)
-    rgb = _shade(world, hits, np.asarray(cam2global[:3, 3], dtype=np.float64), prims_half)
+    rgb = _shade(world, hits, np.asarray(cam2global[:3, 3], dtype=np.float64), prims_half, world.shadow_polygons(prims))
     srgb = np.clip(rgb, 0, 1) ** (1 / 1.1)
     image = np.round(srgb * 255).astype(np.uint8).reshape(h, w, 3)
     depth = (hits.t.numpy() * depth_scale.reshape(-1)).reshape(h, w).astype(np.float32)

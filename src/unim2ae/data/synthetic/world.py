@@ -16,6 +16,7 @@ from unim2ae.data.synthetic.maps import SceneMap
 from unim2ae.data.synthetic.materials import GroundRaster, Palette
 from unim2ae.data.synthetic.objects import BOX_BOTTOM, Part
 from unim2ae.data.synthetic.raycast import Primitives
+from unim2ae.data.synthetic.shadows import shadow_polygons
 
 NO_BODY = -1
 GROUND_BODY = 0
@@ -147,6 +148,16 @@ class World:
             [s.box_pattern, attrs(bx, "pattern"), s.cyl_pattern, attrs(cy, "pattern")]
         ).astype(np.int64)
         self.num_boxes = len(s.box_center) + len(bx)
+        self._static_shadows: list[np.ndarray] | None = None
+
+    def shadow_polygons(self, prims: Primitives) -> list[np.ndarray]:
+        """Ground shadow outlines of every primitive in ``prims`` (from :meth:`primitives_at`)."""
+        n_sb, n_sc, nb = len(self.statics.box_center), len(self.statics.cyl_center), prims.num_boxes
+        if self._static_shadows is None:
+            idx = np.concatenate([np.arange(n_sb), nb + np.arange(n_sc)])
+            self._static_shadows = shadow_polygons(prims, self.palette.sun, idx)
+        dynamic = np.concatenate([np.arange(n_sb, nb), nb + np.arange(n_sc, prims.num - nb)])
+        return self._static_shadows + shadow_polygons(prims, self.palette.sun, dynamic)
 
     # ---- time queries -------------------------------------------------------------------------
     def ego_pose(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

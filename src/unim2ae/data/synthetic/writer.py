@@ -255,7 +255,7 @@ def write_scene(
             "nbr_samples": m,
             "first_sample_token": samples[0]["token"],
             "last_sample_token": samples[-1]["token"],
-            "name": f"scene-{index:04d}",
+            "name": f"synthetic-{index:04d}",
             "description": f"synthetic {world.layout.kind} road, {n_obj} objects, seed {seed}",
         }
     )
