@@ -14,7 +14,7 @@ from unim2ae.data.synthetic.camera import render
 from unim2ae.data.synthetic.lidar import LidarScan, noise_rng, scan
 from unim2ae.data.synthetic.placement import build_world
 from unim2ae.data.synthetic.tables import TABLES
-from unim2ae.data.synthetic.writer import scene_start_us
+from unim2ae.data.synthetic.writer import encode_jpeg, scene_start_us
 from unim2ae.geometry.transforms import rigid_matrix
 
 VERSION = "v1.0-mini"
@@ -152,7 +152,8 @@ def test_boxes_contain_their_returns_and_num_lidar_pts_matches(synth_nusc, world
 
 def test_lidar_returns_land_on_the_same_object_in_every_camera(synth_root, synth_nusc, world, synth_cfg):
     """Key LiDAR points projected with the index's lidar2img hit pixels of the same body in the
-    renderer's id buffer, where the camera sees them (not hidden behind something nearer)."""
+    renderer's id buffer, where the camera sees them (not hidden behind something nearer); the
+    renderer, driven by the tables' poses, reproduces the written JPEGs."""
     index = NuScenesIndex.build(synth_root, VERSION, use_cache=False)
     agree = compared = in_image = 0
     for key in index.keyframes:
@@ -171,6 +172,8 @@ def test_lidar_returns_land_on_the_same_object_in_every_camera(synth_root, synth
                 t,
                 synth_cfg.camera.far,
             )
+            # the image on disk is this rendering, byte for byte (the tables describe the written pixels)
+            assert Path(cam.path).read_bytes() == encode_jpeg(frame.rgb, synth_cfg.camera.jpeg_quality)
             uvd = hom @ cam.lidar2img.T
             d = uvd[:, 2]
             with np.errstate(divide="ignore", invalid="ignore"):

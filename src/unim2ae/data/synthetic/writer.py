@@ -8,6 +8,7 @@ tables, so the tables are exactly the truth of the sensor data.
 
 from __future__ import annotations
 
+import io
 import json
 import shutil
 from collections.abc import Callable
@@ -40,6 +41,13 @@ class DatasetSummary:
     sweeps: int
     images: int
     annotations: int
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
+    """The JPEG bytes written for an ``(H, W, 3)`` uint8 image (deterministic encoder settings)."""
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
 
 
 def scene_start_us(index: int) -> int:
@@ -199,7 +207,7 @@ def write_scene(
             filename = f"samples/{cam.channel}/{logfile}__{cam.channel}__{ts}.jpg"
             path = out / filename
             path.parent.mkdir(parents=True, exist_ok=True)
-            Image.fromarray(frame.rgb).save(path, format="JPEG", quality=cfg.camera.jpeg_quality)
+            path.write_bytes(encode_jpeg(frame.rgb, cfg.camera.jpeg_quality))
             add_sample_data(cam.channel, ts, True, k, filename, "jpg", size[0], size[1], translation, rotation, chain)
             bodies, counts = np.unique(frame.body, return_counts=True)
             for b, c in zip(bodies.tolist(), counts.tolist()):
