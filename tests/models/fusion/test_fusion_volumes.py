@@ -111,3 +111,26 @@ def test_mmim_single_level_and_bad_input():
     assert out.shape == (2, cfg.volume_dim, 3, 4, 1)
     with pytest.raises(ValueError, match="volumes"):
         m([torch.randn(1, cfg.volume_dim, 3, 4, 1)] * 2)
+
+
+def test_mmim_attention_at_zero_offsets_reads_each_cell_in_both_volumes():
+    """Layout check: x-major tokens, shapes (X, Y, Z), coordinates (z, y, x) address the same cell."""
+    from unim2ae.models.fusion.deformable import DeformableAttention
+    from unim2ae.models.fusion.mmim import to_tokens
+
+    torch.manual_seed(0)
+    C, grid = 6, (3, 4, 2)
+    attn = DeformableAttention(C, heads=2, levels=2, points=2, ndim=3)
+    with torch.no_grad():
+        attn.sampling_offsets.bias.zero_()  # every point at the reference; uniform weights (zero init)
+        for lin in (attn.value_proj, attn.output_proj):
+            lin.weight.copy_(torch.eye(C))
+            lin.bias.zero_()
+    vol_l, vol_c = torch.randn(1, C, *grid), torch.randn(1, C, *grid)
+    x = torch.cat([to_tokens(vol_l), to_tokens(vol_c)], 1)
+    ref = volume_reference_points(grid).repeat(2, 1)[None, :, None, :]
+    out = attn(x, x, ref, torch.tensor([grid, grid]))
+    n = 3 * 4 * 2
+    want = 0.5 * (to_tokens(vol_l) + to_tokens(vol_c))
+    torch.testing.assert_close(out[:, :n], want)
+    torch.testing.assert_close(out[:, n:], want)
