@@ -15,11 +15,13 @@ from unim2ae.ops.deform_attn import (
     level_starts,
 )
 
-SHAPES = {2: [(3, 5), (2, 3)], 3: [(2, 3, 4), (1, 2, 3)]}
+# "3z1": every level one cell deep (a Z = 1 volume), which the gather path handles with 4 corners
+SHAPES = {2: [(3, 5), (2, 3)], 3: [(2, 3, 4), (1, 2, 3)], "3z1": [(1, 3, 4), (1, 2, 2)]}
 
 
-def _inputs(d: int, B=2, Q=5, H=2, Dh=3, K=2, dtype=torch.float32, spread=0.3):
-    shapes = torch.tensor(SHAPES[d])
+def _inputs(kind, B=2, Q=5, H=2, Dh=3, K=2, dtype=torch.float32, spread=0.3):
+    shapes = torch.tensor(SHAPES[kind])
+    d = shapes.shape[1]
     starts = level_starts(shapes)
     S = int(shapes.prod(1).sum())
     Lv = shapes.shape[0]
@@ -57,14 +59,14 @@ def _brute_force(value, shapes, starts, loc, attn):
     return out.reshape(B, Q, H * Dh)
 
 
-@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("d", [2, 3, "3z1"])
 @pytest.mark.parametrize("fn", [deform_attn_reference, deform_attn_gather])
 def test_matches_brute_force(d, fn):
     value, shapes, starts, loc, attn = _inputs(d, dtype=torch.float64)
     torch.testing.assert_close(fn(value, shapes, starts, loc, attn), _brute_force(value, shapes, starts, loc, attn))
 
 
-@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("d", [2, 3, "3z1"])
 def test_gather_matches_reference_outputs_and_grads(d):
     value, shapes, starts, loc, attn = _inputs(d, B=2, Q=7, H=3, Dh=4, K=3)
     grads = []
@@ -85,7 +87,7 @@ def test_gather_chunking_does_not_change_result():
     torch.testing.assert_close(whole, tiny_chunks)
 
 
-@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("d", [2, 3, "3z1"])
 @pytest.mark.parametrize("fn", [deform_attn_reference, deform_attn_gather])
 def test_gradcheck_float64(d, fn):
     value, shapes, starts, loc, attn = _inputs(d, B=1, Q=2, H=2, Dh=2, K=2, dtype=torch.float64, spread=0.2)

@@ -17,7 +17,8 @@ head), ``Lv`` levels, ``K`` points per level, ``d`` spatial dims (2 or 3).
 
 Two implementations, same signature, selected by ``impl`` in :func:`deform_attn`:
 - ``"reference"``: one ``grid_sample`` per level (readable; what the official MSDA does).
-- ``"gather"``: explicit gather of the ``2**d`` corner rows of a head-major flattened value tensor,
+- ``"gather"``: explicit gather of the ``2**d`` corner rows (``2**(d-1)`` when an axis has size 1, e.g. a
+  ``Z = 1`` volume) of a head-major flattened value tensor,
   weighted by (attention x interpolation weight) and reduced with ``bmm``; a custom autograd
   Function with its own backward (scatter-add into the value gradient), processed in query chunks so
   the corner tensor never exceeds ``chunk_bytes``. Nothing ``[B*H, Dh, Q, K]``-sized per level is kept.
@@ -110,19 +111,24 @@ def deform_attn_reference(
 class _Corners:
     """Bilinear/trilinear corners of a chunk of samples, stored corner-major per row.
 
-    ``R = n*H`` rows (query, head); ``M = Lv*K`` samples per row; ``C = 2**d`` corners. Inside a row the
-    order of the ``C*M`` (corner, sample) terms does not matter to ``embedding_bag``, so corners are
-    kept as contiguous ``(R, M)`` planes, which keeps every elementwise op a plain vector loop.
+    ``R = n*H`` rows (query, head); ``M = Lv*K`` samples per row; ``C`` corners (``2**d``, or fewer
+    when an axis has size 1 in every level: such an axis has one corner, e.g. ``Z = 1`` volumes gather
+    4 corners instead of 8). Inside a row the order of the ``C*M`` terms does not matter to
+    ``embedding_bag``, so corners are kept as contiguous ``(R, M)`` planes.
     """
 
     idx: torch.Tensor  # (R, C*M) int64 rows of the head-major flat value
     w: torch.Tensor  # (R, C*M) interpolation weight (0 where the corner is padding)
-    axis_w: list  # d x [w_corner0, w_corner1], each (R, M)
-    axis_dw: list  # d x [dw0, dw1]: derivatives of axis_w w.r.t. the normalised coordinate
+    axis_w: list  # d x [w per corner of that axis], each (R, M)
+    axis_dw: list  # d x [dw per corner]: derivatives of axis_w w.r.t. the normalised coordinate
 
     @property
     def corner_bits(self) -> list[tuple[int, ...]]:
-        return list(itertools.product((0, 1), repeat=len(self.axis_w)))
+        return list(itertools.product(*[range(len(w)) for w in self.axis_w]))
+
+    @property
+    def num_corners(self) -> int:
+        return len(self.corner_bits)
 
 
 def _corner_terms(loc: torch.Tensor, shapes: torch.Tensor, starts: torch.Tensor, head_base: torch.Tensor) -> _Corners:
@@ -149,12 +155,20 @@ def _corner_terms(loc: torch.Tensor, shapes: torch.Tensor, starts: torch.Tensor,
         i0 = i0f.long()
         v0 = ((i0 >= 0) & (i0 < size)).to(loc.dtype)
         v1 = ((i0 >= -1) & (i0 < size - 1)).to(loc.dtype)
-        axis_w.append([((1.0 - frac) * v0).reshape(R, M), (frac * v1).reshape(R, M)])
-        axis_dw.append([(-size_f * v0).reshape(R, M), (size_f * v1).reshape(R, M)])
+        w0, w1 = ((1.0 - frac) * v0).reshape(R, M), (frac * v1).reshape(R, M)
+        d0, d1 = (-size_f * v0).reshape(R, M), (size_f * v1).reshape(R, M)
+        if bool((sizes[a] == 1).all()):
+            # one cell along this axis: at most one of the two corners is inside, and it is cell 0
+            axis_w.append([w0 + w1])
+            axis_dw.append([d0 + d1])
+            axis_idx.append([torch.zeros_like(i0)])
+            continue
         st = strides[a].view(1, Lv, 1)
+        axis_w.append([w0, w1])
+        axis_dw.append([d0, d1])
         axis_idx.append([(i0.clamp(0, None).minimum(size - 1) * st), ((i0 + 1).clamp(0, None).minimum(size - 1) * st)])
     idx, w = [], []
-    for bits in itertools.product((0, 1), repeat=d):
+    for bits in itertools.product(*[range(len(aw)) for aw in axis_w]):
         i = offset.expand(R, Lv, K)
         wc = axis_w[0][bits[0]]
         for a, c in enumerate(bits):
@@ -172,11 +186,12 @@ def _location_grad(corners: _Corners, g: torch.Tensor) -> torch.Tensor:
     Args: g ``(R, C*M)`` corner-major (gradient w.r.t. each corner's combined weight). Returns ``(R, M, d)``.
     """
     d = len(corners.axis_w)
-    g = g.view(g.shape[0], 2**d, -1)
+    bits_list = corners.corner_bits
+    g = g.view(g.shape[0], len(bits_list), -1)
     out = []
     for a in range(d):
         acc = 0
-        for k, bits in enumerate(corners.corner_bits):
+        for k, bits in enumerate(bits_list):
             t = g[:, k] * corners.axis_dw[a][bits[a]]
             for e, c in enumerate(bits):
                 if e != a:
@@ -184,6 +199,11 @@ def _location_grad(corners: _Corners, g: torch.Tensor) -> torch.Tensor:
             acc = acc + t
         out.append(acc)
     return torch.stack(out, -1)
+
+
+def _num_corners(spatial_shapes: torch.Tensor) -> int:
+    """Corners per sample: 2 per axis, 1 for an axis of size 1 in every level."""
+    return 2 ** int((spatial_shapes > 1).any(0).sum())
 
 
 def _chunks(B: int, Q: int, H: int, J: int, Dh: int, elem: int, chunk_bytes: int):
@@ -214,7 +234,7 @@ class _GatherDeformAttn(torch.autograd.Function):
     def forward(ctx, value, spatial_shapes, level_start, loc, attn, chunk_bytes):
         B, S, H, Dh = value.shape
         _, Q, _, Lv, K, d = loc.shape
-        C, M = 2**d, Lv * K
+        C, M = _num_corners(spatial_shapes), Lv * K
         flat_v = value.permute(0, 2, 1, 3).reshape(B * H * S, Dh)  # head-major rows
         out = value.new_empty(B, Q, H, Dh)
         heads = torch.arange(H, device=value.device)
@@ -235,7 +255,7 @@ class _GatherDeformAttn(torch.autograd.Function):
         value, spatial_shapes, level_start, loc, attn = ctx.saved_tensors
         B, S, H, Dh = value.shape
         _, Q, _, Lv, K, d = loc.shape
-        C, M = 2**d, Lv * K
+        C, M = _num_corners(spatial_shapes), Lv * K
         need_v, _, _, need_loc, need_attn, _ = ctx.needs_input_grad
         flat_v = value.permute(0, 2, 1, 3).reshape(B * H * S, Dh)
         grad_out = grad_out.reshape(B, Q, H, Dh)
