@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.path import Path as MplPath
 from PIL import Image, ImageDraw
-from shapely.geometry import LineString, MultiLineString, Polygon
+from shapely.geometry import LineString, Polygon
 from shapely.ops import unary_union
 
 from unim2ae.data.synthetic.layout import Layout, Street
@@ -315,10 +315,3 @@ def semantic_prior_png(scene_map: SceneMap, extent: tuple[float, float]) -> Imag
         for poly in scene_map.polygons[name]:
             draw.polygon(px(poly.exterior.coords), fill=255)
     return img
-
-
-def line_parts(geom) -> list[LineString]:
-    """Line pieces of a (Multi)LineString."""
-    if isinstance(geom, MultiLineString):
-        return list(geom.geoms)
-    return [geom]

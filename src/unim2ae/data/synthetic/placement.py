@@ -188,7 +188,6 @@ class _Placer:
         if len(lay.streets) > 1:
             mid = lay.streets[1].line.length / 2
             self.s_range.append((mid - 70.0, mid + 70.0))
-        self.zone = None
 
     # ---- helpers ----------------------------------------------------------------------------
     def material(self, x, y):
@@ -245,7 +244,6 @@ class _Placer:
                 break
         else:
             return
-        self.zone = (side, s, d0)
         x, y, h = st.line.pose(s, side * (d0 + 6.0))
         self.add_object(
             "construction_vehicle",
@@ -467,24 +465,27 @@ class _Placer:
             return False
         return self.add_object(name, traj)
 
-    def ensure_all_classes(self) -> None:
-        """Retry the fallback placement of any class the scene is still missing."""
+    def ensure_all_classes(self, attempts: int = 200) -> None:
+        """Retry fallback placements (a yard beyond the sidewalk, a parking strip, the sidewalk) of any
+        class the scene is still missing."""
         lay, rng = self.layout, self.rng
         for name in CLASS_SPECS:
-            for _ in range(60):
+            for _ in range(attempts):
                 if self.count(name):
                     break
                 si = int(rng.integers(len(lay.streets)))
                 st = lay.streets[si]
                 side = 1 if rng.random() < 0.5 else -1
-                if name in ("bicycle", "motorcycle"):
-                    self.parked_cycle(name)
-                elif name == "pedestrian":
-                    d = side * (st.edge(side) + 1.2)
-                    self.add_object(name, self.static_at(si, self.s_sample(si), d, float(rng.uniform(-3, 3))))
-                elif name in ("traffic_cone", "barrier", "construction_vehicle", "trailer", "truck", "bus", "car"):
-                    # off-road beyond the sidewalk (a yard), or on the parking strip
-                    d = side * (st.edge(side) + st.sidewalk_w + 1.0 + CLASS_SPECS[name].lwh_high[1] / 2)
-                    traj = self.static_at(si, self.s_sample(si), d)
-                    if self.material(traj.x, traj.y)[0] == TERRAIN:
-                        self.add_object(name, traj)
+                half_w = CLASS_SPECS[name].lwh_high[1] / 2
+                mode = int(rng.integers(3))
+                if mode == 0:  # a yard beyond the sidewalk
+                    d, want = st.edge(side) + st.sidewalk_w + 0.8 + half_w, TERRAIN
+                elif mode == 1 and (st.park_left if side > 0 else st.park_right) and name != "pedestrian":
+                    d, want = st.drive_half + st.park_w / 2, None  # the parking strip
+                elif name in ("pedestrian", "bicycle", "motorcycle", "traffic_cone"):
+                    d, want = st.edge(side) + st.sidewalk_w - 0.4 - half_w, SIDEWALK
+                else:
+                    continue
+                traj = self.static_at(si, self.s_sample(si), side * d, np.pi if side > 0 else 0.0)
+                if want is None or self.material(traj.x, traj.y)[0] == want:
+                    self.add_object(name, traj)
