@@ -22,6 +22,7 @@ def test_default_lidar_is_a_32_beam_spinning_sensor():
     assert np.all(np.diff(el) > 0)
     assert cfg.lidar.max_range <= 70.0
     assert 0 < cfg.lidar.range_noise_std <= cfg.lidar.range_noise_clip <= 0.03
+    assert 0 < cfg.lidar.drop_prob <= 0.05 and cfg.lidar.drop_prob + cfg.lidar.drop_far <= 0.2
 
 
 def test_default_timeline_is_20hz_sweeps_between_2hz_keyframes():
@@ -61,5 +62,7 @@ def test_bad_configs_are_rejected():
         SyntheticConfig(scenes=0)
     with pytest.raises(ValueError, match="elevation"):
         LidarConfig(elevation_min_deg=10.0, elevation_max_deg=-30.0)
+    with pytest.raises(ValueError, match="drop"):
+        LidarConfig(drop_prob=0.6, drop_far=0.5)
     with pytest.raises(ValueError, match="16x16"):
         CameraConfig(image_size=(8, 8))

@@ -25,6 +25,8 @@ class LidarConfig:
     min_range: float = 0.5
     range_noise_std: float = 0.01  # metres, Gaussian along the ray
     range_noise_clip: float = 0.02  # noise is clipped to +-this (boxes keep a larger margin)
+    drop_prob: float = 0.02  # returns lost at any range
+    drop_far: float = 0.10  # extra loss at max_range, growing with (range / max_range)^2
 
     def __post_init__(self):
         if self.beams < 1 or self.azimuth_steps < 8:
@@ -33,6 +35,8 @@ class LidarConfig:
             raise ValueError("LiDAR elevation_min_deg must be below elevation_max_deg")
         if not 0 < self.min_range < self.max_range:
             raise ValueError("LiDAR needs 0 < min_range < max_range")
+        if not (0 <= self.drop_prob and 0 <= self.drop_far and self.drop_prob + self.drop_far < 1):
+            raise ValueError("LiDAR drop probabilities must be >= 0 and sum below 1")
 
 
 @dataclass(frozen=True)

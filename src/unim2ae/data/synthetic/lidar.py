@@ -96,8 +96,13 @@ def scan(world: World, sensor2global: np.ndarray, t: float, cfg: LidarConfig, rn
     order = np.arange(n).reshape(beams, steps).T.reshape(-1)
     t_ray = hits.t.numpy()[order]
     prim = hits.prim.numpy()[order]
-    ok = np.isfinite(t_ray) & (t_ray >= cfg.min_range)
     noise = np.clip(rng.normal(0.0, cfg.range_noise_std, n), -cfg.range_noise_clip, cfg.range_noise_clip)
+    # lost returns: a base rate growing with range (weak far echoes)
+    keep = (
+        rng.random(n)
+        >= cfg.drop_prob + cfg.drop_far * np.minimum(np.nan_to_num(t_ray, posinf=0.0) / cfg.max_range, 1.0) ** 2
+    )
+    ok = np.isfinite(t_ray) & (t_ray >= cfg.min_range) & keep
     ray = order[ok]
     rng_m = (t_ray + noise)[ok]
     dirs = dirs_s.numpy()[ray].astype(np.float64)
