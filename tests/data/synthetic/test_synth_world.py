@@ -12,6 +12,7 @@ from shapely.geometry import Point, Polygon
 from unim2ae.data.nuscenes import CATEGORY_TO_CLASS, CLASSES
 from unim2ae.data.synthetic import SyntheticConfig
 from unim2ae.data.synthetic.objects import BOX_BOTTOM, CLASS_SPECS, GEOM_MARGIN
+from unim2ae.data.synthetic.occupancy import obb_overlap
 from unim2ae.data.synthetic.placement import build_world
 from unim2ae.data.synthetic.rig import EGO_BOX_CENTER, EGO_BOX_HALF
 
@@ -102,3 +103,17 @@ def test_same_seed_same_world_other_seed_other_world():
     np.testing.assert_array_equal(a.primitives_at(1.0).box_center, b.primitives_at(1.0).box_center)
     c = build_world(SyntheticConfig(seed=5), 1)
     assert len(c.objects) != len(a.objects) or not np.array_equal(c.object_poses(0.0), a.object_poses(0.0))
+
+
+def test_obb_overlap_matches_polygon_intersection():
+    rng = np.random.default_rng(0)
+    n = 400
+    c1, c2 = rng.uniform(-3, 3, (n, 2)), rng.uniform(-3, 3, (n, 2))
+    h1, h2 = rng.uniform(0.1, 2, (n, 2)), rng.uniform(0.1, 2, (n, 2))
+    y1, y2 = rng.uniform(-np.pi, np.pi, n), rng.uniform(-np.pi, np.pi, n)
+    got = obb_overlap(c1, h1, y1, c2, h2, y2)
+    want = np.array(
+        [_poly(*c1[i], y1[i], *h1[i]).intersection(_poly(*c2[i], y2[i], *h2[i])).area > 1e-9 for i in range(n)]
+    )
+    assert got.any() and not got.all()
+    np.testing.assert_array_equal(got, want)
