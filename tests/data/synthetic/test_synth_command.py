@@ -6,9 +6,10 @@ import hashlib
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from unim2ae.cli import main
-from unim2ae.data.synthetic import load_map_layers, rasterize_layers
+from unim2ae.data.synthetic import load_map_layers, rasterize_layers, scene_location
 from unim2ae.data.synthetic.maps import MAP_LAYERS
 from unim2ae.geometry.transforms import rigid_matrix
 
@@ -76,7 +77,9 @@ def test_map_layers_rasterise_around_the_ego(synth_root, synth_nusc):
     sample = synth_nusc.sample[0]
     sd = synth_nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
     ep = synth_nusc.get("ego_pose", sd["ego_pose_token"])
-    log = synth_nusc.get("log", synth_nusc.get("scene", sample["scene_token"])["log_token"])
+    scene = synth_nusc.get("scene", sample["scene_token"])
+    log = synth_nusc.get("log", scene["log_token"])
+    assert scene_location(synth_root, scene["name"]) == log["location"]
     layers = load_map_layers(synth_root, log["location"])
     ego2global = rigid_matrix(ep["translation"], ep["rotation"])
     bev = rasterize_layers(layers, ego2global, (-50.0, 50.0), (-50.0, 50.0), 0.5)
@@ -95,6 +98,13 @@ def test_map_layers_rasterise_around_the_ego(synth_root, synth_nusc):
     # the devkit semantic prior agrees at the ego position
     mask = synth_nusc.get("map", log["map_token"])["mask"]
     assert mask.is_on_mask(ep["translation"][0], ep["translation"][1])
+
+
+def test_missing_map_and_scene_are_named(synth_root, tmp_path):
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        load_map_layers(synth_root, "nowhere")
+    with pytest.raises(KeyError, match="scene.json"):
+        scene_location(synth_root, "no-such-scene")
 
 
 def test_existing_dataset_is_refused_unless_overwrite(tmp_path, capsys):
@@ -120,3 +130,13 @@ def test_existing_dataset_is_refused_unless_overwrite(tmp_path, capsys):
     assert "already there" in capsys.readouterr().out
     assert main([*argv, "--overwrite"]) == 0
     assert not stale.exists() and (out / "v1.0-mini" / "sample.json").is_file()
+
+
+def test_bev_of_every_index_keyframe_in_the_lidar_frame(synth_root):
+    from unim2ae.data.nuscenes import NuScenesIndex
+
+    index = NuScenesIndex.build(synth_root, "v1.0-mini", use_cache=False)
+    for k in index.keyframes:
+        layers = load_map_layers(synth_root, scene_location(synth_root, k.scene_name))
+        bev = rasterize_layers(layers, k.ego2global @ k.lidar2ego, (-10.0, 10.0), (-10.0, 10.0), 0.5)
+        assert bev[MAP_LAYERS.index("drivable_area"), 20, 20]  # under the LiDAR

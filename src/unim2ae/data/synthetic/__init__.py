@@ -7,16 +7,18 @@ writes the 13 tables, sensor files and map layers that ``NuScenes(version, datar
 """
 
 from unim2ae.data.synthetic.config import DEMO_IMAGE_SIZE, CameraConfig, LidarConfig, SyntheticConfig
-from unim2ae.data.synthetic.maps import load_map_layers, rasterize_layers
+from unim2ae.data.synthetic.maps import MAP_LAYERS, load_map_layers, rasterize_layers, scene_location
 from unim2ae.data.synthetic.writer import DatasetSummary, write_dataset
 
 __all__ = [
     "DEMO_IMAGE_SIZE",
     "CameraConfig",
     "DatasetSummary",
+    "MAP_LAYERS",
     "LidarConfig",
     "SyntheticConfig",
     "load_map_layers",
     "rasterize_layers",
+    "scene_location",
     "write_dataset",
 ]

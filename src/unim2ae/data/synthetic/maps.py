@@ -240,6 +240,16 @@ def load_map_layers(dataroot: Path, location: str) -> dict:
     return doc["layers"]
 
 
+def scene_location(dataroot: Path, scene_name: str, version: str = "v1.0-mini") -> str:
+    """The map location of a scene (``scene -> log -> location`` in the tables)."""
+    tables = Path(dataroot) / version
+    scenes = {r["name"]: r for r in json.loads((tables / "scene.json").read_text())}
+    if scene_name not in scenes:
+        raise KeyError(f"{tables / 'scene.json'}: no scene named {scene_name!r}")
+    logs = {r["token"]: r for r in json.loads((tables / "log.json").read_text())}
+    return logs[scenes[scene_name]["log_token"]]["location"]
+
+
 def rasterize_layers(
     layers: dict,
     frame2global: np.ndarray,
