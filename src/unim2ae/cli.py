@@ -14,7 +14,10 @@ import sys
 COMMANDS: dict[str, str] = {
     "check-data": "check_data",
     "demo": "demo",
+    "export": "export",
     "make-demo-data": "make_demo_data",
+    "pretrain": "pretrain",
+    "visualize": "visualize",
 }
 
 
@@ -38,10 +41,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
     if args.command is None:
         parser.print_help()
         return 2
+    # commands with ACCEPTS_OVERRIDES take unknown `--a.b=value` arguments as config overrides
+    if extra and not getattr(args._module, "ACCEPTS_OVERRIDES", False):
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    args.overrides = extra
     return int(args._module.run(args) or 0)
 
 

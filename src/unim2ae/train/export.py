@@ -36,7 +36,8 @@ def _submodule(model: nn.Module, path: str) -> nn.Module:
         raise ExportError(f"model {type(model).__name__} has no sub-module {path!r}") from e
 
 
-def export_parts(model: nn.Module, parts: Mapping[str, str], path: str | Path, config: dict | None = None) -> dict:
+def export_parts(model: nn.Module, parts: Mapping[str, str], path: str | Path, config: dict | None = None,
+                 info: dict | None = None) -> dict:
     """Write ``parts`` (name → sub-module path in ``model``) of ``model`` to ``path``; return the manifest.
 
     Args:
@@ -44,10 +45,11 @@ def export_parts(model: nn.Module, parts: Mapping[str, str], path: str | Path, c
         parts: e.g. ``{"lidar_encoder": "lidar.encoder", "mmim": "fusion.mmim"}``; paths must not overlap.
         path: output ``.safetensors`` (written atomically).
         config: the run config (plain dict) recorded in the manifest.
+        info: anything else worth recording (e.g. the source checkpoint and step).
     """
     path = Path(path)
     tensors: dict[str, torch.Tensor] = {}
-    manifest: dict = {"format": FORMAT, "parts": {}, "config": config or {}}
+    manifest: dict = {"format": FORMAT, "parts": {}, "info": info or {}, "config": config or {}}
     for name, mod_path in parts.items():
         module = _submodule(model, mod_path)
         sd = module.state_dict()

@@ -1,0 +1,129 @@
+"""``unim2ae pretrain``: pre-train UniM2AE; ``--resume RUN_DIR`` continues a run exactly.
+
+    unim2ae pretrain --data DATAROOT --version V --preset paper|tiny --out RUN_DIR
+                     [--epochs N | --steps N] [--batch-size B] [--split S] [--a.b=value ...]
+    torchrun --nproc_per_node=8 -m unim2ae pretrain ...          # DDP (see docs/training.md)
+"""
+
+from __future__ import annotations
+
+import os
+
+HELP = "pre-train UniM2AE (single process or under torchrun); --resume RUN_DIR continues exactly"
+ACCEPTS_OVERRIDES = True  # unknown `--a.b=value` arguments are config overrides
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--data", help="nuScenes-format dataroot")
+    parser.add_argument("--version", default=None, help="table folder (default v1.0-mini)")
+    parser.add_argument("--split", default=None, help="official split (e.g. train, mini_train); default: all keyframes")
+    parser.add_argument("--preset", choices=("paper", "tiny"), default=None, help="model + data + training preset")
+    parser.add_argument("--out", help="run directory (config.yaml, metrics.jsonl, checkpoints/)")
+    length = parser.add_mutually_exclusive_group()
+    length.add_argument("--epochs", type=int, default=None, help="run length in epochs")
+    length.add_argument("--steps", type=int, default=None, help="run length in optimizer steps")
+    parser.add_argument("--batch-size", type=int, default=None, help="samples per process per step")
+    parser.add_argument("--resume", metavar="RUN_DIR", default=None,
+                        help="continue the run in RUN_DIR from its newest checkpoint (its config.yaml is used)")
+    parser.epilog = ("Any other setting is a dotted override, e.g. --train.lr=1e-4 --train.accum_steps=4 "
+                     "--model.lidar.mask_ratio=0.6 --data.num_sweeps=4 (see RUN_DIR/config.yaml for the keys).")
+
+
+def normalize_overrides(extra: list[str]) -> list[str]:
+    """``["--a.b=1", "--c.d", "2"]`` → ``["a.b=1", "c.d=2"]``; anything else is an error."""
+    from unim2ae.config import ConfigError
+
+    out, i = [], 0
+    while i < len(extra):
+        item = extra[i]
+        if not item.startswith("--") or "." not in item.split("=", 1)[0]:
+            raise ConfigError(f"unrecognized argument {item!r} (overrides look like --section.key=value)")
+        if "=" in item:
+            out.append(item[2:])
+            i += 1
+        elif i + 1 < len(extra) and not extra[i + 1].startswith("--"):
+            out.append(f"{item[2:]}={extra[i + 1]}")
+            i += 2
+        else:
+            raise ConfigError(f"override {item!r} has no value")
+    return out
+
+
+def _is_main() -> bool:
+    return int(os.environ.get("RANK", "0")) == 0
+
+
+def prepare(args):
+    """Resolve the run config and the run directory; returns ``(cfg, run_dir, resume, index)``."""
+    import dataclasses
+    from pathlib import Path
+
+    from unim2ae.config import ConfigError, apply_overrides
+    from unim2ae.train import run_config as rc
+    from unim2ae.train.checkpoint import latest_checkpoint
+    from unim2ae.train.config import with_length
+
+    overrides = normalize_overrides(getattr(args, "overrides", []) or [])
+    if args.resume:
+        run_dir = Path(args.resume)
+        if args.out and Path(args.out).resolve() != run_dir.resolve():
+            raise ConfigError("--resume RUN_DIR continues RUN_DIR; do not give another --out")
+        for name in ("preset", "version", "split", "batch_size"):
+            if getattr(args, name) is not None:
+                flag = "--" + name.replace("_", "-")
+                raise ConfigError(f"{flag} cannot change on --resume (it is in {run_dir}/config.yaml)")
+        cfg = rc.load(run_dir / "config.yaml")
+        if args.data:  # the dataset moved
+            cfg = dataclasses.replace(cfg, source=dataclasses.replace(cfg.source, root=str(args.data)))
+        cfg = dataclasses.replace(cfg, train=with_length(cfg.train, epochs=args.epochs, steps=args.steps))
+        cfg = apply_overrides(cfg, overrides)
+        if latest_checkpoint(run_dir / "checkpoints") is None:
+            raise ConfigError(f"{run_dir}: nothing to resume (no checkpoint under {run_dir / 'checkpoints'})")
+        return cfg, run_dir, True, None
+    if not args.data or not args.out:
+        raise ConfigError("give --data DATAROOT and --out RUN_DIR (or --resume RUN_DIR)")
+    run_dir = Path(args.out)
+    if latest_checkpoint(run_dir / "checkpoints") is not None:
+        raise ConfigError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --out")
+    source = rc.DataSource(root=str(args.data), version=args.version or "v1.0-mini", split=args.split or "")
+    index = rc.open_index(source)
+    cfg = rc.resolve(args.preset or "paper", source, source_width=rc.source_width(index), epochs=args.epochs,
+                     steps=args.steps, batch_size=args.batch_size, overrides=overrides)
+    return cfg, run_dir, False, index
+
+
+def run(args) -> int:
+    from unim2ae.config import ConfigError
+    from unim2ae.data.errors import DataError
+    from unim2ae.train import run_config as rc
+    from unim2ae.train.checkpoint import CheckpointError, write_atomic
+    from unim2ae.train.loop import NonFiniteLossError, pretrain
+
+    try:
+        cfg, run_dir, resume, index = prepare(args)
+        dataset = rc.build_dataset(cfg, train=True, index=index)
+        model = rc.build_model(cfg)
+    except (ConfigError, DataError, CheckpointError, KeyError, ValueError) as e:
+        print(f"pretrain: {e}")
+        return 2
+    text = rc.dumps(cfg)
+    if _is_main():
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_atomic(run_dir / "config.yaml", text)
+        verb = "resuming" if resume else "starting"
+        print(f"pretrain: {verb} {run_dir} (preset {cfg.preset}, {len(dataset)} samples, "
+              f"{sum(p.numel() for p in model.parameters()):,} parameters)")
+    try:
+        result = pretrain(model, dataset, cfg.train, run_dir, config_yaml=text, resume=resume)
+    except NonFiniteLossError as e:
+        print(f"pretrain: aborted: {e}")
+        return 3
+    except (CheckpointError, DataError) as e:
+        print(f"pretrain: {e}")
+        return 2
+    if _is_main():
+        last = result.history[-1] if result.history else {}
+        state = "interrupted" if result.interrupted else "done"
+        print(f"pretrain: {state} at step {result.steps}; last loss {last.get('loss', float('nan')):.4f}; "
+              f"checkpoint {result.checkpoint}")
+    return 0

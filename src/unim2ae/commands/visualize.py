@@ -1,0 +1,156 @@
+"""``unim2ae visualize --checkpoint CKPT --out DIR``: reconstruction pictures of a pre-trained model.
+
+Per sample: ``cam_<i>.png`` (a row per camera: original / masked / reconstruction / reconstruction with
+the visible patches pasted in) and ``lidar_bev_<i>.png`` (input points; the masked voxels' true and
+predicted points, full range and zoomed; predicted occupancy of the masked and fake voxels); plus
+``loss_curve.png`` from the run's ``metrics.jsonl``. Samples use the deterministic test pipeline;
+masks are drawn from ``--seed``.
+"""
+
+from __future__ import annotations
+
+HELP = "write reconstruction pictures (cameras, LiDAR BEV) and the loss curve of a pre-training checkpoint"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="checkpoint directory, or a run directory (newest)")
+    parser.add_argument("--data", default=None, help="dataroot (default: the one in the checkpoint's config)")
+    parser.add_argument("--version", default=None, help="table folder (default: the checkpoint's)")
+    parser.add_argument("--split", default=None, help="split (default: the checkpoint's)")
+    parser.add_argument("--out", required=True, help="output folder for the PNGs")
+    parser.add_argument("--samples", type=int, default=1, help="how many samples to draw (default 1)")
+    parser.add_argument("--first", type=int, default=0, help="index of the first sample (default 0)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the masks")
+
+
+# ---- outputs -> pictures (pure tensor math) -------------------------------------------------------
+def camera_reconstruction(images, mask, pred, patch: int, norm_pix: bool, eps: float):
+    """Reconstructed images and removed-pixel masks of one sample.
+
+    Args:
+        images: ``(Ncam, 3, H, W)`` network inputs; mask: ``(Ncam, h·w)`` bool removed cells;
+        pred: ``(Ncam, h·w, p·p·3)`` decoder output (norm-pix space when ``norm_pix``).
+    Returns:
+        recon ``(Ncam, 3, H, W)`` in the inputs' normalised space, removed ``(Ncam, H, W)`` bool.
+    """
+    from unim2ae.models.camera.losses import patchify, unpatchify
+    from unim2ae.models.camera.masking import upsample_mask
+
+    h, w = images.shape[-2] // patch, images.shape[-1] // patch
+    pred = pred.float()
+    if norm_pix:  # undo the per-patch standardisation with the true patch's statistics (official vis_image)
+        target = patchify(images.float(), patch)
+        mean = target.mean(dim=-1, keepdim=True)
+        var = target.var(dim=-1, keepdim=True, unbiased=True)
+        pred = pred * (var + eps).sqrt() + mean
+    return unpatchify(pred, (h, w), patch), upsample_mask(mask, (h, w), patch)
+
+
+def lidar_reconstruction(dec, pred, grid, sample: int = 0) -> dict:
+    """Masked voxels' true and predicted points (metres) and the occupancy BEV of one sample.
+
+    Args:
+        dec: :class:`~unim2ae.models.lidar.branch.LidarDecoderOutput`; pred: the LiDAR predictions;
+        grid: the LiDAR :class:`~unim2ae.geometry.VoxelGrid`; sample: batch index.
+    Returns:
+        ``gt_xyz (Q, 3)``, ``pred_xyz (R, 3)``, ``occupancy (X, Y)`` (NaN where no masked/fake voxel).
+    """
+    import torch
+
+    in_sample = dec.coords_bzyx[:, 0] == sample
+    half = torch.tensor(grid.voxel_size, dtype=torch.float32, device=dec.feats.device) / 2
+    rows = (dec.masked & in_sample).nonzero()[:, 0]
+    centres = grid.voxel_centers(dec.coords_bzyx[rows])[:, None, :]  # (Vm, 1, 3)
+    gt = (centres + dec.targets.points[rows] * half)[~dec.targets.padding[rows]]
+    predicted = (centres + pred.points[rows].float() * half).reshape(-1, 3)
+    hidden = (~dec.visible & in_sample).nonzero()[:, 0]
+    gx, gy, _ = grid.grid_size
+    occ = torch.full((gx * gy,), float("nan"))
+    c = dec.coords_bzyx[hidden].cpu()
+    prob = torch.sigmoid(pred.occupancy_logit[hidden].float()).cpu()
+    cell = c[:, 3] * gy + c[:, 2]  # (x, y) cell, max over z
+    occ = occ.scatter_reduce(0, cell, prob, reduce="amax", include_self=False)
+    return {"gt_xyz": gt, "pred_xyz": predicted, "occupancy": occ.view(gx, gy)}
+
+
+def draw_sample(model, cfg, sample, out_dir, name: str, generator) -> list:
+    """Run ``model`` on one sample and write its pictures; returns the written paths."""
+    from pathlib import Path
+
+    import torch
+
+    from unim2ae import viz
+    from unim2ae.data.batch import collate
+    from unim2ae.data.nuscenes import CAMERAS
+
+    batch = collate([sample])
+    with torch.no_grad():
+        out = model(batch, generator=generator)
+    out_dir = Path(out_dir)
+    written = []
+    losses = ", ".join(f"{k} {v.item():.3f}" for k, v in out.terms.items())
+    if out.camera_pred is not None:
+        c = cfg.model.camera
+        recon, removed = camera_reconstruction(batch.images[0], out.camera_mask, out.camera_pred, c.stride,
+                                               c.norm_pix_loss, c.norm_pix_eps)
+        names = list(CAMERAS)[: batch.images.shape[1]]
+        written.append(viz.plot_camera_reconstruction(
+            batch.images[0], removed, recon, cfg.data.mean, cfg.data.std, out_dir / f"cam_{name}.png", names=names,
+            title=f"sample {sample.token[:8]}: camera reconstruction ({c.mask_ratio:.0%} of patches removed)"))
+    if out.lidar is not None:
+        grid = cfg.model.lidar.grid
+        rec = lidar_reconstruction(out.lidar, out.lidar_predictions, grid)
+        pts = batch.points[:, :3]
+        pts = pts[grid.in_range(pts)]
+        x0, y0, _ = grid.min_xyz
+        x1, y1, _ = grid.max_xyz
+        written.append(viz.plot_lidar_bev(
+            pts, rec["gt_xyz"], rec["pred_xyz"], (x0, y0, x1, y1), out_dir / f"lidar_bev_{name}.png",
+            occupancy=rec["occupancy"], zoom=min(15.0, (x1 - x0) / 4),
+            title=f"sample {sample.token[:8]}: LiDAR reconstruction — {losses}"))
+    return written
+
+
+def run(args) -> int:
+    import dataclasses
+    from pathlib import Path
+
+    import torch
+
+    from unim2ae import viz
+    from unim2ae.config import ConfigError
+    from unim2ae.data.errors import DataError
+    from unim2ae.train import run_config as rc
+    from unim2ae.train.checkpoint import CheckpointError, load_checkpoint, load_weights
+    from unim2ae.train.logging import METRICS
+
+    try:
+        ck = load_checkpoint(args.checkpoint, with_state=False)
+        cfg = rc.loads(ck.config_yaml, f"{ck.path}/config.yaml")
+        src = cfg.source
+        src = dataclasses.replace(src, root=args.data or src.root, version=args.version or src.version,
+                                  split=src.split if args.split is None else args.split)
+        cfg = dataclasses.replace(cfg, source=src)
+        dataset = rc.build_dataset(cfg, train=False)
+        model = rc.build_model(cfg)
+        load_weights(model, ck.weights, ck.path)
+    except (ConfigError, CheckpointError, DataError, KeyError, ValueError) as e:
+        print(f"visualize: {e}")
+        return 2
+    model.eval()
+    out = Path(args.out)
+    written = []
+    generator = torch.Generator().manual_seed(args.seed)
+    last = min(len(dataset), args.first + args.samples)
+    for i in range(args.first, last):
+        written += draw_sample(model, cfg, dataset[i], out, str(i), generator)
+    metrics = ck.path.parent.parent / METRICS
+    if metrics.is_file():
+        try:
+            written.append(viz.plot_loss_curve(metrics, out / "loss_curve.png",
+                                               title=f"{ck.path.parent.parent.name}: pre-training loss"))
+        except ValueError as e:  # no finite loss logged yet
+            print(f"visualize: no loss curve: {e}")
+    for p in written:
+        print(f"wrote {p}")
+    return 0
