@@ -13,8 +13,8 @@ from shapely.geometry import LineString, MultiPoint
 
 from unim2ae.data.synthetic.raycast import Primitives, primitive_corners
 
-SHADOW_RES = 0.1  # metres per cell of the per-frame shadow raster
-SHADOW_RANGE = 80.0  # metres around the camera where ground shadows are drawn
+SHADOW_RES = 0.05  # metres per cell of the per-frame shadow raster
+SHADOW_RANGE = 60.0  # metres around the camera where ground shadows are drawn
 
 
 def shadow_polygons(prims: Primitives, sun: np.ndarray, index: np.ndarray | None = None) -> list[np.ndarray]:
