@@ -226,3 +226,11 @@ def test_annotated_motion_matches_the_world(synth_nusc, world):
         assert abs(v - speed) <= 0.05 * speed + 1e-3, (obj.name, v, speed)
         checked += 1
     assert checked >= 10
+
+
+def test_visibility_levels_follow_what_the_cameras_see(synth_nusc):
+    """Levels come from id-buffer pixel counts: objects seen well by the LiDAR are mostly visible too."""
+    levels = [a["visibility_token"] for a in synth_nusc.sample_annotation]
+    assert set(levels) <= {"1", "2", "3", "4"} and len(set(levels)) >= 2
+    dense = [a["visibility_token"] for a in synth_nusc.sample_annotation if a["num_lidar_pts"] >= 20]
+    assert dense and np.mean([v in ("3", "4") for v in dense]) >= 0.6
