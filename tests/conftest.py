@@ -16,6 +16,9 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_REAL_FRAME = REPO.parent / "shared" / "data" / "nuscenes-real-frame"
 
+# Tiny tensors: one intra-op thread is faster than two and immune to oversubscription on a shared machine.
+torch.set_num_threads(int(os.environ.get("UNIM2AE_TEST_THREADS", "1")))
+
 
 def _real_frame_dir() -> Path:
     return Path(os.environ.get("UNIM2AE_REAL_FRAME", DEFAULT_REAL_FRAME))
