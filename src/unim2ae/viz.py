@@ -141,8 +141,8 @@ def plot_lidar_bev(
 
     for ax, lim, label in ((axes[0, 1], (x0, y0, x1, y1), "masked voxels"),
                            (axes[1, 1], (-zoom, -zoom, zoom, zoom), f"masked voxels, ±{zoom:g} m")):
-        scatter(ax, gt, c="0.6", s=1.5, label=f"ground truth ({len(gt)})")
-        scatter(ax, pred, c="tab:red", s=1.5, label=f"predicted ({len(pred)})")
+        scatter(ax, pred, c="tab:red", s=1.5, alpha=0.5, label=f"predicted ({len(pred)})")
+        scatter(ax, gt, c="black", s=1.0, label=f"ground truth ({len(gt)})")  # on top: the target
         ax.set_title(label, fontsize=_FONT + 1)
         ax.legend(loc="upper right", fontsize=_FONT - 1, markerscale=6)
         ax.set_xlim(lim[0], lim[2])
@@ -154,7 +154,7 @@ def plot_lidar_bev(
         im = ax.imshow(occ.T, origin="lower", extent=(x0, x1, y0, y1), cmap="magma", vmin=0, vmax=1,
                        interpolation="nearest")
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02).set_label("P(real voxel)", fontsize=_FONT)
-        ax.set_title("predicted occupancy (decoder voxels)", fontsize=_FONT + 1)
+        ax.set_title("predicted occupancy of the hidden (masked + fake) voxels", fontsize=_FONT + 1)
     else:
         ax.set_axis_off()
     for ax in (axes[0, 0], axes[0, 1], axes[1, 0]):

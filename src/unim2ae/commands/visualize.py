@@ -88,7 +88,7 @@ def draw_sample(model, cfg, sample, out_dir, name: str, generator) -> list:
         out = model(batch, generator=generator)
     out_dir = Path(out_dir)
     written = []
-    losses = ", ".join(f"{k} {v.item():.3f}" for k, v in out.terms.items())
+    losses = ", ".join(f"{k} {v.item():.3f}" for k, v in out.terms.items() if k.startswith("lidar"))
     if out.camera_pred is not None:
         c = cfg.model.camera
         recon, removed = camera_reconstruction(batch.images[0], out.camera_mask, out.camera_pred, c.stride,
@@ -107,7 +107,7 @@ def draw_sample(model, cfg, sample, out_dir, name: str, generator) -> list:
         written.append(viz.plot_lidar_bev(
             pts, rec["gt_xyz"], rec["pred_xyz"], (x0, y0, x1, y1), out_dir / f"lidar_bev_{name}.png",
             occupancy=rec["occupancy"], zoom=min(15.0, (x1 - x0) / 4),
-            title=f"sample {sample.token[:8]}: LiDAR reconstruction — {losses}"))
+            title=f"sample {sample.token[:8]}: LiDAR reconstruction\n{losses}"))
     return written
 
 

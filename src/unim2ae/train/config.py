@@ -41,6 +41,9 @@ class TrainConfig:
         seed: seeds the model RNG (per rank), the data order and the per-sample augmentation.
         device: ``auto`` (CUDA when available), ``cpu``, ``cuda``.
         find_unused_parameters: passed to DDP.
+        deterministic: ``torch.use_deterministic_algorithms`` (warn-only) — ``auto``: on for CPU runs
+            (e.g. advanced-indexing backward sums in a thread-dependent order otherwise), off on GPUs
+            where it costs speed.
         sync_batchnorm: under DDP on GPUs, BatchNorm layers become SyncBatchNorm (the official VFE uses
             naiveSyncBN1d); torch has no CPU SyncBatchNorm, so gloo runs keep per-process statistics.
         progress: show a progress bar (rank 0 only).
@@ -74,6 +77,7 @@ class TrainConfig:
     device: Literal["auto", "cpu", "cuda"] = "auto"
     find_unused_parameters: bool = False
     sync_batchnorm: bool = True
+    deterministic: Literal["auto", "on", "off"] = "auto"
     progress: bool = True
 
     def __post_init__(self) -> None:

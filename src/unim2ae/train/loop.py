@@ -337,6 +337,10 @@ def pretrain(
     run_dir = Path(run_dir)
     own_dist = dist_info is None
     info = dist_info if dist_info is not None else init_distributed(cfg.device)
+    was_deterministic = (torch.are_deterministic_algorithms_enabled(),
+                         torch.is_deterministic_algorithms_warn_only_enabled())
+    if cfg.deterministic == "on" or (cfg.deterministic == "auto" and info.device.type == "cpu"):
+        torch.use_deterministic_algorithms(True, warn_only=True)
     try:
         seed_everything(derive_seed(cfg.seed, info.rank, 0x0DE1))
         trainer = _Trainer(model, dataset, cfg, run_dir, config_yaml, collate_fn, info)
@@ -355,5 +359,6 @@ def pretrain(
         finally:
             logger.close()
     finally:
+        torch.use_deterministic_algorithms(was_deterministic[0], warn_only=was_deterministic[1])
         if own_dist:
             shutdown_distributed(info)

@@ -1,0 +1,91 @@
+"""``unim2ae pretrain / visualize / export`` end to end on the tiny preset and a tiny synthetic dataroot."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import pytest
+import torch
+from PIL import Image
+
+from unim2ae.cli import main
+from unim2ae.train import run_config as rc
+from unim2ae.train.checkpoint import list_checkpoints, load_checkpoint
+from unim2ae.train.export import load_into, load_part, read_manifest
+from unim2ae.train.logging import read_metrics
+
+
+@pytest.fixture(scope="module")
+def demo_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demo") / "data"
+    assert main(["make-demo-data", str(root), "--scenes", "1", "--samples-per-scene", "2", "--seed", "0",
+                 "--image-size", "352", "198", "--azimuth-steps", "256", "--quiet"]) == 0
+    return root
+
+
+def _losses(run):
+    return {r["step"]: r["loss"] for r in read_metrics(run) if "loss" in r}
+
+
+def test_pretrain_resume_visualize_export(demo_root, tmp_path):
+    run = tmp_path / "run"
+    args = ["pretrain", "--data", str(demo_root), "--preset", "tiny", "--out", str(run), "--steps", "2",
+            "--batch-size", "1", "--train.ckpt_interval=1", "--train.progress", "false"]
+    assert main(args) == 0
+    cfg = rc.load(run / "config.yaml")
+    assert cfg.preset == "tiny" and cfg.train.steps == 2 and cfg.train.batch_size == 1 and not cfg.train.progress
+    assert cfg.data.resize_lim[0] > DataConfigTiny.resize_lim[0]  # adapted to the 352-px-wide images
+    assert [p.name for p in list_checkpoints(run / "checkpoints")] == ["step_00000001", "step_00000002"]
+    recs = [r for r in read_metrics(run) if "loss" in r]
+    assert [r["step"] for r in recs] == [1, 2] and all(math.isfinite(r["loss"]) for r in recs)
+    assert {"terms/lidar_occupancy", "terms/lidar_chamfer_src", "terms/camera_pixel"} <= set(recs[0])
+    assert load_checkpoint(run).config_yaml == (run / "config.yaml").read_text()
+
+    # a new run into the same directory is refused; --resume continues it
+    assert main(args) == 2
+
+    # resume exactness with the real model: drop the last checkpoint, resume, get the same step 2
+    again = tmp_path / "again"
+    shutil.copytree(run, again)
+    shutil.rmtree(again / "checkpoints" / "step_00000002")
+    assert main(["pretrain", "--resume", str(again)]) == 0
+    assert _losses(again) == _losses(run)  # bit-exact: masks, data order, augmentation, BN statistics
+    a, b = load_checkpoint(run), load_checkpoint(again)
+    assert b.step == 2 and all(torch.equal(a.weights[k], b.weights[k]) for k in a.weights)
+
+    # pictures
+    viz = tmp_path / "viz"
+    assert main(["visualize", "--checkpoint", str(run), "--out", str(viz)]) == 0
+    for name in ("cam_0.png", "lidar_bev_0.png", "loss_curve.png"):
+        w, h = Image.open(viz / name).size
+        assert w >= 800 and h >= 500, name
+
+    # export → fresh modules, no missing keys
+    out = tmp_path / "encoders.safetensors"
+    assert main(["export", "--checkpoint", str(run), "--out", str(out)]) == 0
+    manifest = read_manifest(out)
+    assert set(manifest["parts"]) == {"lidar_vfe", "lidar_sst_encoder", "camera_swin", "lidar_to_volume",
+                                      "camera_to_volume", "mmim"}
+    assert json.loads(out.with_suffix(".json").read_text())["info"]["step"] == 2
+    fresh = rc.build_model(rc.loads(json.dumps(manifest["config"])))
+    load_into(fresh, out)
+    for name, part in manifest["parts"].items():
+        module = fresh.get_submodule(part["module"])
+        for k, v in module.state_dict().items():
+            assert torch.equal(v, a.weights[f"{part['module']}.{k}"]), (name, k)
+    swin = rc.build_model(cfg).camera.encoder  # a standalone freshly built module
+    load_part(swin, out, "camera_swin")
+
+
+def test_bad_override_and_missing_resume_are_clear_errors(demo_root, tmp_path, capsys):
+    base = ["pretrain", "--data", str(demo_root), "--preset", "tiny", "--out", str(tmp_path / "r")]
+    assert main(base + ["--train.no_such_key=1"]) == 2
+    assert "no_such_key" in capsys.readouterr().out
+    assert main(base + ["--train.lr=fast"]) == 2
+    assert "train.lr" in capsys.readouterr().out
+    assert main(["pretrain", "--resume", str(tmp_path / "nothing")]) == 2
+
+
+DataConfigTiny = rc.data_preset("tiny")
