@@ -42,3 +42,27 @@ def test_other_ranks_write_nothing(tmp_path):
     log.log_step(_rec(1), write=True)
     log.close()
     assert not (tmp_path / "r1").exists()
+
+
+def test_tensorboard_events_when_importable(tmp_path, monkeypatch):
+    import sys
+    import types
+
+    calls = []
+
+    class FakeWriter:  # stands in for torch.utils.tensorboard.SummaryWriter (tensorboard is optional)
+        def __init__(self, log_dir, purge_step):
+            calls.append(("init", log_dir, purge_step))
+
+        def add_scalar(self, tag, value, step):
+            calls.append((tag, value, step))
+
+        def close(self):
+            calls.append(("close",))
+
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", types.SimpleNamespace(SummaryWriter=FakeWriter))
+    log = RunLogger(tmp_path, total_steps=5, start_step=2, progress=False)
+    log.log_step(_rec(3, 0.5), write=True)
+    log.close()
+    assert calls[0] == ("init", str(tmp_path / "tb"), 3)
+    assert ("train/loss", 0.5, 3) in calls and calls[-1] == ("close",)
