@@ -9,8 +9,8 @@ Conventions (those of ``grid_sample``, so the reference is a direct call):
 - ``spatial_shapes[l]`` is a level's size, slowest axis first: ``(H, W)`` or ``(D, H, W)``; the level's
   values are flattened in that row-major order (``index = (d * H + y) * W + x``).
 - ``sampling_locations[..., :]`` are normalised coordinates, fastest axis first: ``(x, y)`` or
-  ``(x, y, z)`` with ``x`` along ``W``. A ``[B, C, X, Y, Z]`` volume is therefore passed as
-  ``value[b, (z*Y + y)*X + x]`` with shape ``(Z, Y, X)``.
+  ``(x, y, z)`` with ``x`` along ``W``. An x-major flattened ``[B, C, X, Y, Z]`` volume (z fastest)
+  is passed with shape ``(X, Y, Z)`` and coordinates ``(z, y, x)`` (the official MMIM layout).
 
 Axis names: ``B`` batch, ``S`` flattened keys over all levels, ``Q`` queries, ``H`` heads (``Dh`` per
 head), ``Lv`` levels, ``K`` points per level, ``d`` spatial dims (2 or 3).
@@ -18,10 +18,12 @@ head), ``Lv`` levels, ``K`` points per level, ``d`` spatial dims (2 or 3).
 Two implementations, same signature, selected by ``impl`` in :func:`deform_attn`:
 - ``"reference"``: one ``grid_sample`` per level (readable; what the official MSDA does).
 - ``"gather"``: explicit gather of the ``2**d`` corner rows (``2**(d-1)`` when an axis has size 1, e.g. a
-  ``Z = 1`` volume) of a head-major flattened value tensor,
-  weighted by (attention x interpolation weight) and reduced with ``bmm``; a custom autograd
-  Function with its own backward (scatter-add into the value gradient), processed in query chunks so
-  the corner tensor never exceeds ``chunk_bytes``. Nothing ``[B*H, Dh, Q, K]``-sized per level is kept.
+  ``Z = 1`` volume) of a head-major flattened value tensor, weighted by (attention x interpolation
+  weight) and reduced by ``embedding_bag`` (a fused gather + weighted sum); a custom autograd Function
+  with its own backward (``index_add`` into the value gradient, the fused per-sample-weight gradient
+  of ``embedding_bag`` for the corner dot products, separable weights for the location gradient),
+  processed in query chunks of at most ``chunk_bytes`` of scatter rows. Nothing ``[B*H, Dh, Q, K]``-
+  sized is kept, so memory stays flat in ``Q`` (about 1/3 of the official layer at the MMIM size).
 """
 
 from __future__ import annotations
@@ -314,7 +316,8 @@ def deform_attn(
 ) -> torch.Tensor:
     """Multi-level deformable attention sampling; ``impl`` picks the implementation (the one place).
 
-    ``"auto"`` = ``"gather"`` (faster and lighter on CPU; see ``benchmarks/deform_attn.py``).
+    ``"auto"`` = ``"gather"``: same speed as ``grid_sample`` on one CPU thread and a third of its
+    memory at the MMIM size (``benchmarks/deform_attn.py``; docs/fusion.md has the numbers).
     Shapes as in :func:`deform_attn_reference`; returns ``(B, Q, H * Dh)``.
     """
     if impl == "reference":
