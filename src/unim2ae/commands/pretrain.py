@@ -17,7 +17,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--data", help="nuScenes-format dataroot")
     parser.add_argument("--version", default=None, help="table folder (default v1.0-mini)")
     parser.add_argument("--split", default=None, help="official split (e.g. train, mini_train); default: all keyframes")
-    parser.add_argument("--preset", choices=("paper", "tiny"), default=None, help="model + data + training preset")
+    parser.add_argument("--preset", choices=("paper", "tiny"), default=None,
+                        help="model + data + training preset (default paper)")
     parser.add_argument("--out", help="run directory (config.yaml, metrics.jsonl, checkpoints/)")
     length = parser.add_mutually_exclusive_group()
     length.add_argument("--epochs", type=int, default=None, help="run length in epochs")
