@@ -36,7 +36,7 @@ def test_pretrain_resume_visualize_export(demo_root, tmp_path):
     assert main(args) == 0
     cfg = rc.load(run / "config.yaml")
     assert cfg.preset == "tiny" and cfg.train.steps == 2 and cfg.train.batch_size == 1 and not cfg.train.progress
-    assert cfg.data.resize_lim[0] > DataConfigTiny.resize_lim[0]  # adapted to the 352-px-wide images
+    assert cfg.data.resize_lim[0] > rc.data_preset("tiny").resize_lim[0]  # adapted to the 352-px-wide images
     assert [p.name for p in list_checkpoints(run / "checkpoints")] == ["step_00000001", "step_00000002"]
     recs = [r for r in read_metrics(run) if "loss" in r]
     assert [r["step"] for r in recs] == [1, 2] and all(math.isfinite(r["loss"]) for r in recs)
@@ -87,5 +87,3 @@ def test_bad_override_and_missing_resume_are_clear_errors(demo_root, tmp_path, c
     assert "train.lr" in capsys.readouterr().out
     assert main(["pretrain", "--resume", str(tmp_path / "nothing")]) == 2
 
-
-DataConfigTiny = rc.data_preset("tiny")
