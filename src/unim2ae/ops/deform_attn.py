@@ -36,7 +36,10 @@ import torch
 import torch.nn.functional as F
 
 Impl = Literal["auto", "reference", "gather"]
-DEFAULT_CHUNK_BYTES = 64 * 2**20
+# Small chunks on purpose: the per-chunk index math is ~100 elementwise ops on (n*H, Lv*K) planes;
+# keeping those planes under torch's intra-op grain (32k elements) runs them inline instead of as
+# parallel regions, which on a loaded CPU (threads descheduled) made 64 MiB chunks ~10x slower.
+DEFAULT_CHUNK_BYTES = 6 * 2**20
 
 
 def _check(value, spatial_shapes, level_start, sampling_locations, attention_weights) -> None:
