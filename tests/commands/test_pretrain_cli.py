@@ -87,3 +87,32 @@ def test_bad_override_and_missing_resume_are_clear_errors(demo_root, tmp_path, c
     assert "train.lr" in capsys.readouterr().out
     assert main(["pretrain", "--resume", str(tmp_path / "nothing")]) == 2
 
+
+
+def test_cli_run_killed_inside_a_checkpoint_write_resumes_exactly(demo_root, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    def args(out):
+        return ["pretrain", "--data", str(demo_root), "--preset", "tiny", "--out", str(out), "--steps", "3",
+                "--batch-size", "1", "--train.ckpt_interval=1", "--train.progress=false"]
+
+    run, marker = tmp_path / "killed", tmp_path / "paused"
+    env = {**os.environ, "UNIM2AE_TEST_PAUSE": "checkpoint@2", "UNIM2AE_TEST_PAUSE_MARKER": str(marker),
+           "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "unim2ae", *args(run)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not marker.exists():
+        assert proc.poll() is None, "the run ended before the pause"
+        assert time.monotonic() < deadline, "the run never reached the pause"
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert [p.name for p in list_checkpoints(run / "checkpoints")] == ["step_00000001"]
+    assert main(["pretrain", "--resume", str(run)]) == 0
+    assert main(args(tmp_path / "straight")) == 0
+    assert _losses(run) == _losses(tmp_path / "straight") and sorted(_losses(run)) == [1, 2, 3]
