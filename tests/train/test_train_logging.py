@@ -66,3 +66,18 @@ def test_tensorboard_events_when_importable(tmp_path, monkeypatch):
     log.close()
     assert calls[0] == ("init", str(tmp_path / "tb"), 3)
     assert ("train/loss", 0.5, 3) in calls and calls[-1] == ("close",)
+
+
+def test_real_tensorboard_event_files(tmp_path):
+    """With the `log` extra installed (as `make test` does), real event files hold the logged scalars."""
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    log = RunLogger(tmp_path, total_steps=5, progress=False)
+    for s, loss in [(1, 3.0), (2, 2.0), (3, 1.5)]:
+        log.log_step(_rec(s, loss), write=True)
+    log.close()
+    acc = EventAccumulator(str(tmp_path / "tb"))
+    acc.Reload()
+    assert "train/loss" in acc.Tags()["scalars"]
+    assert [(e.step, e.value) for e in acc.Scalars("train/loss")] == [(1, 3.0), (2, 2.0), (3, 1.5)]
