@@ -115,8 +115,9 @@ def test_garbage_jpeg(real_index, paper_grid, tmp_path):
 
 def test_image_size_differs_from_tables(real_index, paper_grid):
     cams = _with_camera(real_index, 3, width=1920, height=1080)
-    with pytest.raises(DataError, match="image is 1600x900 but the tables say 1920x1080"):
+    with pytest.raises(DataError, match="image is 1600x900 but the tables say 1920x1080") as e:
         _sample_with(real_index, paper_grid, cameras=cams)
+    assert str(e.value).startswith(f"{cams[3].path}: ")
 
 
 def test_calibration_that_projects_nothing(real_index, paper_grid):
