@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 from unim2ae.cli import main
 from unim2ae.data.nuscenes import NuScenesIndex
 
@@ -90,3 +92,24 @@ def test_help_lists_every_command_also_as_module():
     for text in (build_parser().format_help(), proc.stdout):
         for name in COMMANDS:
             assert f"    {name}" in text, name
+
+
+def test_non_finite_points_and_wrong_image_size_are_named(frame_copy, tmp_path, capsys):
+    k = NuScenesIndex.build(frame_copy, "v1.0-mini", use_cache=False).keyframes[0]
+    lidar = Path(k.lidar_path)
+    pts = np.fromfile(lidar, dtype=np.float32).reshape(-1, 5).copy()
+    pts[7, 2] = np.inf
+    lidar.unlink()
+    pts.tofile(lidar)
+    table = frame_copy / "v1.0-mini" / "sample_data.json"
+    rows = json.loads(table.read_text())
+    for r in rows:
+        if r["token"] == k.cameras[2].token:
+            r["width"], r["height"] = 800, 450
+    table.write_text(json.dumps(rows))
+
+    assert _run(frame_copy, tmp_path) == 1
+    problems = [line for line in capsys.readouterr().out.splitlines() if line.startswith("PROBLEM")]
+    assert len(problems) == 2, problems
+    assert any(f"{lidar}: 1 of {len(pts)} points have NaN or inf values (first at row 7)" in p for p in problems)
+    assert any(f"{k.cameras[2].path}: image is 1600x900 but the tables say 800x450" in p for p in problems)
