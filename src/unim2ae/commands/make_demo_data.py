@@ -29,11 +29,15 @@ def run(args) -> int:
 
     from unim2ae.data.synthetic import CameraConfig, LidarConfig, SyntheticConfig, write_dataset
 
-    camera = CameraConfig() if args.image_size is None else CameraConfig(image_size=tuple(args.image_size))
-    lidar = LidarConfig() if args.azimuth_steps is None else LidarConfig(azimuth_steps=args.azimuth_steps)
-    cfg = SyntheticConfig(
-        scenes=args.scenes, samples_per_scene=args.samples_per_scene, seed=args.seed, camera=camera, lidar=lidar
-    )
+    try:
+        camera = CameraConfig() if args.image_size is None else CameraConfig(image_size=tuple(args.image_size))
+        lidar = LidarConfig() if args.azimuth_steps is None else LidarConfig(azimuth_steps=args.azimuth_steps)
+        cfg = SyntheticConfig(
+            scenes=args.scenes, samples_per_scene=args.samples_per_scene, seed=args.seed, camera=camera, lidar=lidar
+        )
+    except ValueError as e:
+        print(f"make-demo-data: bad option: {e}")
+        return 2
     start = time.perf_counter()
     try:
         summary = write_dataset(Path(args.out), cfg, progress=None if args.quiet else print, overwrite=args.overwrite)

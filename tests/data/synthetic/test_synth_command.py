@@ -140,3 +140,15 @@ def test_bev_of_every_index_keyframe_in_the_lidar_frame(synth_root):
         layers = load_map_layers(synth_root, scene_location(synth_root, k.scene_name))
         bev = rasterize_layers(layers, k.ego2global @ k.lidar2ego, (-10.0, 10.0), (-10.0, 10.0), 0.5)
         assert bev[MAP_LAYERS.index("drivable_area"), 20, 20]  # under the LiDAR
+
+
+@pytest.mark.parametrize(
+    "option, problem",
+    [(["--scenes", "0"], "at least one scene"), (["--image-size", "8", "8"], "at least 16x16"),
+     (["--azimuth-steps", "2"], "azimuth steps")],
+)
+def test_bad_options_are_named_and_nothing_is_written(tmp_path, capsys, option, problem):
+    out = tmp_path / "ds"
+    assert main(["make-demo-data", str(out), *option, "--quiet"]) == 2
+    assert problem in capsys.readouterr().out
+    assert not out.exists()
