@@ -78,10 +78,11 @@ def main() -> None:
         elapsed = time.perf_counter() - t0
     keyframes = summary.samples
     print(
-        f"demo set: {summary.scenes} scenes x {args.samples_per_scene} keyframes, {summary.sweeps} LiDAR sweeps "
+        f"dataset: {summary.scenes} scenes x {args.samples_per_scene} keyframes, {summary.sweeps} LiDAR sweeps "
         f"({cfg.lidar.beams} x {cfg.lidar.azimuth_steps} rays), {summary.images} images "
         f"{args.image_size[0]}x{args.image_size[1]}, {summary.annotations} annotations"
     )
+    print(f"keyframes: {keyframes}")
     print(f"total_seconds: {elapsed:.1f}")
     print(f"camera_culling_speedup: {cam_ratio:.1f}")
     print(f"lidar_culling_speedup: {lidar_ratio:.1f}")
