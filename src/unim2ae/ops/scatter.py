@@ -92,4 +92,4 @@ def gather_from_volume(volume: torch.Tensor, coords_bzyx: torch.Tensor) -> torch
     """Read a dense volume at voxel cells. ``volume [B, C, X, Y, Z]``, ``coords_bzyx (V, 4)`` -> ``(V, C)``."""
     B, C, X, Y, Z = volume.shape
     flat = _flat_xyz(coords_bzyx, (X, Y, Z))
-    return volume.permute(0, 2, 3, 4, 1).reshape(B * X * Y * Z, C)[flat]
+    return volume.permute(0, 2, 3, 4, 1).reshape(B * X * Y * Z, C).index_select(0, flat)

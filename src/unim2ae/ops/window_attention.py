@@ -229,11 +229,14 @@ def window_attention(
     if L == 0:
         return v.new_zeros(v.shape)
     outs = []
+    # index_select, not x[idx]: the same values, and its backward (index_add) is cheaper on CPU and
+    # does not depend on the thread order when an index repeats (padding slots all read token 0)
     for bucket in plan.buckets:
-        idx = bucket.token_index.clamp(min=0)  # padding gathers token 0; masked out below
-        qb = q[idx].transpose(1, 2)  # (n, H, T, Dh)
-        kb = k[idx].transpose(1, 2)
-        vb = v[idx].transpose(1, 2)
+        n, T = bucket.token_index.shape
+        idx = bucket.token_index.clamp(min=0).flatten()  # padding gathers token 0; masked out below
+        qb = q.index_select(0, idx).view(n, T, H, -1).transpose(1, 2)  # (n, H, T, Dh)
+        kb = k.index_select(0, idx).view(n, T, H, -1).transpose(1, 2)
+        vb = v.index_select(0, idx).view(n, T, H, -1).transpose(1, 2)
         pad_key = bucket.key_padding[:, None, None, :]  # (n, 1, 1, T)
         bias = _bias_for(bias_fn, bucket.token_index, H)
         if bias is None:
@@ -241,8 +244,9 @@ def window_attention(
         else:
             mask = bias.to(q.dtype).masked_fill(pad_key, float("-inf"))
         ob = F.scaled_dot_product_attention(qb, kb, vb, attn_mask=mask, dropout_p=dropout_p)
-        outs.append(ob.transpose(1, 2)[~bucket.key_padding])  # (real slots, H, Dv)
-    return torch.cat(outs)[plan.restore]
+        real = (~bucket.key_padding).flatten().nonzero()[:, 0]  # row-major, as plan.restore expects
+        outs.append(ob.transpose(1, 2).reshape(n * T, H, -1).index_select(0, real))  # (real slots, H, Dv)
+    return torch.cat(outs).index_select(0, plan.restore)
 
 
 # ---- reference -------------------------------------------------------------------------------------

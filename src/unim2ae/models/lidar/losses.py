@@ -45,11 +45,17 @@ def lidar_losses(
     """
     with torch.autocast(device_type=pred.points.device.type, enabled=False):
         idx = masked.nonzero()[:, 0]
-        dist = chamfer_distance(pred.points[idx].float(), targets.points[idx].float(), None, targets.padding[idx])
+        # index_select: same rows as [idx], with a cheaper backward on CPU
+        dist = chamfer_distance(
+            pred.points.index_select(0, idx).float(),
+            targets.points.index_select(0, idx).float(),
+            None,
+            targets.padding.index_select(0, idx),
+        )
         src, dst = chamfer_loss(dist)
         return {
             "lidar_occupancy": occupancy_loss(pred.occupancy_logit, fake),
-            "lidar_num_points": num_points_loss(pred.num_points[idx], targets.num_points[idx]),
+            "lidar_num_points": num_points_loss(pred.num_points.index_select(0, idx), targets.num_points[idx]),
             "lidar_chamfer_src": src,
             "lidar_chamfer_dst": dst,
         }

@@ -21,7 +21,8 @@ from unim2ae.ops.voxelize import Voxelization
 def point_decorations(points: torch.Tensor, vox: Voxelization, grid: VoxelGrid) -> torch.Tensor:
     """``points (P, F)`` -> ``(P, F + 6)``: raw features, offset to voxel point mean, offset to voxel centre."""
     xyz = points[:, :3].float()
-    cluster_mean = scatter_mean(xyz, vox.point2voxel, vox.num_voxels)[vox.point2voxel]
+    # index_select rather than x[idx]: same values, a cheaper and thread-order-independent backward on CPU
+    cluster_mean = scatter_mean(xyz, vox.point2voxel, vox.num_voxels).index_select(0, vox.point2voxel)
     centre = grid.voxel_centers(vox.point_coords_bzyx)
     return torch.cat([points.float(), xyz - cluster_mean, xyz - centre], dim=1)
 
@@ -66,5 +67,5 @@ class DynamicVFE(nn.Module):
             x = layer(x)
             voxel = scatter_max(x, vox.point2voxel, vox.num_voxels)
             if i < len(self.vfe_layers) - 1:
-                x = torch.cat([x, voxel[vox.point2voxel]], dim=1)
+                x = torch.cat([x, voxel.index_select(0, vox.point2voxel)], dim=1)
         return voxel, decorated
