@@ -61,3 +61,22 @@ def test_volume_round_trip_and_layout():
     assert torch.equal(feats.grad, torch.ones(17, 3))
     with pytest.raises(ValueError):
         scatter_to_volume(feats, coords + torch.tensor([0, 0, 0, X]), (X, Y, Z), 3)
+
+
+def test_scatter_max_ties_share_the_gradient_evenly():
+    # group 0: column 0 is a three-way tie, column 1 a two-way tie; group 1 a single row
+    vals = torch.tensor([[1.0, 2.0], [1.0, 0.0], [1.0, 2.0], [3.0, -1.0]], requires_grad=True)
+    out = scatter_max(vals, torch.tensor([0, 0, 0, 1]), 2)
+    assert out.tolist() == [[1.0, 2.0], [3.0, -1.0]]
+    out.sum().backward()
+    torch.testing.assert_close(vals.grad, torch.tensor([[1 / 3, 0.5], [1 / 3, 0.0], [1 / 3, 0.5], [1.0, 1.0]]))
+
+
+def test_volume_moves_gradcheck_float64():
+    X, Y, Z = 3, 2, 2
+    cells = torch.randperm(2 * X * Y * Z, generator=torch.Generator().manual_seed(2))[:7]
+    coords = torch.stack([cells // (X * Y * Z), (cells // (X * Y)) % Z, (cells // X) % Y, cells % X], 1)
+    feats = torch.randn(7, 2, dtype=torch.float64, requires_grad=True)
+    vol = torch.randn(2, 2, X, Y, Z, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda f: scatter_to_volume(f, coords, (X, Y, Z), 2), (feats,))
+    assert torch.autograd.gradcheck(lambda v: gather_from_volume(v, coords), (vol,))

@@ -202,3 +202,30 @@ def test_empty_and_bad_inputs():
     plan = plan_windows(torch.zeros(3, dtype=torch.long))
     with pytest.raises(ValueError):
         window_attention(torch.zeros(4, 1, 2), torch.zeros(4, 1, 2), torch.zeros(4, 1, 2), plan)
+
+
+@pytest.mark.parametrize("shift", [(0, 0, 0), (0, 8, 8)])
+def test_sst_windows_with_the_default_buckets_match_the_loop(shift):
+    """SST's own layout: 16 x 16 x 1 windows, shifts (0, 0) and (8, 8), drop levels 30/60/100/200/256;
+    occupancy grows along x and is lower in the upper z slice, so every level is populated."""
+    gen = torch.Generator().manual_seed(7)
+    Z, Y, X = 2, 48, 48
+    z, y, x = torch.meshgrid(torch.arange(Z), torch.arange(Y), torch.arange(X), indexing="ij")
+    density = (x.float() + 1) / X * torch.where(z == 0, 1.0, 0.3)
+    keep = torch.rand(z.shape, generator=gen) < density
+    c = torch.stack([torch.zeros_like(z[keep]), z[keep], y[keep], x[keep]], 1)
+    c = c[torch.randperm(len(c), generator=gen)]
+    plan = plan_windows(window_ids(c, (1, 16, 16), shift, (Z, Y, X)))
+    lengths = [b.length for b in plan.buckets]
+    if shift == (0, 0, 0):
+        assert lengths == [30, 60, 100, 200, 256]
+    assert set(lengths) <= {30, 60, 100, 200, 256}  # a 16 x 16 x 1 window never overflows
+    q, k, v = (torch.randn(len(c), 2, 4, generator=gen) for _ in range(3))
+    results = []
+    for fn in (window_attention, window_attention_reference):
+        qq, kk, vv = (t.clone().requires_grad_() for t in (q, k, v))
+        out = fn(qq, kk, vv, plan)
+        (out * torch.linspace(-1, 1, out.numel()).view_as(out)).sum().backward()
+        results.append((out.detach(), qq.grad, kk.grad, vv.grad))
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
