@@ -41,3 +41,10 @@ def test_presets_and_grid(tmp_path):
 def test_invalid_configs_are_rejected(change):
     with pytest.raises(ValueError):
         dataclasses.replace(LidarConfig.paper(), **change)
+
+
+def test_paper_ground_truth_masking_and_head_settings():
+    cfg = LidarConfig.paper()
+    assert (cfg.point_features, cfg.vfe_channels, cfg.max_points_per_voxel) == (5, (64, 128), 100)
+    assert (cfg.mask_ratio, cfg.mask_mode, cfg.fake_ratio, cfg.num_chamfer_points) == (0.7, "bernoulli", 0.1, 10)
+    assert cfg.voxel_size == (0.5, 0.5, 4.0) and cfg.point_cloud_range == (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)

@@ -8,7 +8,7 @@ import torch
 
 from unim2ae.models.lidar.config import LidarConfig
 from unim2ae.models.lidar.masking import build_masking
-from unim2ae.models.lidar.sst import SSTDecoder, SSTEncoder, sst_window_layouts
+from unim2ae.models.lidar.sst import SSTDecoder, SSTEncoder, SSTLayer, sst_window_layouts
 from unim2ae.ops.pos_embed import window_sine_embed
 
 CFG = dataclasses.replace(
@@ -98,3 +98,25 @@ def test_dropout_only_in_training():
     enc.train()
     with torch.no_grad():
         assert not torch.allclose(enc(x, c), enc(x, c))
+
+
+def test_layer_is_post_norm_with_position_on_queries_and_keys_only():
+    """One window holding every token: an SST layer equals torch's MultiheadAttention with the same
+    weights, q = k = x + pos, v = x, then post-norm residuals and a GELU FFN."""
+    g = torch.Generator().manual_seed(6)
+    cells = torch.randperm(64, generator=g)[:20]  # 20 cells of the first 8 x 8 window, z = 0
+    c = torch.stack([torch.zeros_like(cells), torch.zeros_like(cells), cells // 8, cells % 8], 1)
+    lay0, _ = sst_window_layouts(c, CFG.grid.grid_size, CFG.window_shape, CFG.window_shift, CFG.buckets, CFG.d_model)
+    assert lay0.plan.num_windows == 1
+    layer = SSTLayer(CFG.d_model, CFG.num_heads, CFG.ffn_dim).eval()
+    with torch.no_grad():
+        for p in layer.parameters():
+            p.normal_(std=0.3)
+    mha = torch.nn.MultiheadAttention(CFG.d_model, CFG.num_heads, batch_first=True).eval()
+    mha.load_state_dict(layer.self_attn.state_dict())
+    x = torch.randn(len(c), CFG.d_model, generator=g)
+    with torch.no_grad():
+        qk = (x + lay0.pos)[None]
+        h = layer.norm1(x + mha(qk, qk, x[None], need_weights=False)[0][0])
+        want = layer.norm2(h + layer.linear2(torch.nn.functional.gelu(layer.linear1(h))))
+        torch.testing.assert_close(layer(x, lay0), want, rtol=1e-5, atol=1e-5)
