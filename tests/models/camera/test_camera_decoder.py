@@ -82,3 +82,14 @@ def test_camera_loss_is_zero_for_the_exact_norm_pix_prediction():
     assert float(camera_reconstruction_loss(torch.zeros_like(perfect), imgs, mask, 32)) == pytest.approx(
         1.0 - 1.0 / (32 * 32 * 3), rel=1e-5
     )
+
+
+def test_paper_decoder_widths():
+    dec = PixelDecoder(CameraConfig.paper())
+    shapes = {name: tuple(p.shape) for name, p in dec.named_parameters()}
+    assert shapes["embed.weight"] == (512, 768) and len(dec.blocks) == 1
+    assert dec.blocks[0].attn.num_heads == 16
+    assert shapes["blocks.0.attn.qkv.weight"] == (1536, 512)
+    assert shapes["blocks.0.mlp.fc1.weight"] == (2048, 512) and shapes["blocks.0.mlp.fc2.weight"] == (512, 2048)
+    assert shapes["pred.weight"] == (32 * 32 * 3, 512)
+    assert not any("pos" in name for name in shapes)  # fixed sin-cos positions, not learned

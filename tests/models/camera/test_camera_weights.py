@@ -96,3 +96,44 @@ def test_prefix_and_layout_detection():
     assert report.missing == () and report.ignored == ("neck.weight",)
     assert detect_layout(["layers.0.downsample.norm.weight"], 4) == "microsoft"
     assert detect_layout(["layers.1.downsample.norm.weight", "layers.3.downsample.norm.weight"], 4) == "timm"
+
+
+def _swin_t_checkpoint_from_the_spec() -> dict[str, torch.Tensor]:
+    """A swin_tiny_patch4_window7_224 state_dict built from Swin-T's definition (not from our model):
+    every tensor is filled with its own index so a mis-routed copy shows."""
+    dims, heads, depths = (96, 192, 384, 768), (3, 6, 12, 24), (2, 2, 6, 2)
+    shapes = {"patch_embed.proj.weight": (96, 3, 4, 4), "patch_embed.proj.bias": (96,),
+              "patch_embed.norm.weight": (96,), "patch_embed.norm.bias": (96,),
+              "norm.weight": (768,), "norm.bias": (768,), "head.weight": (1000, 768), "head.bias": (1000,)}
+    for i, (c, h, d) in enumerate(zip(dims, heads, depths)):
+        for j in range(d):
+            b = f"layers.{i}.blocks.{j}."
+            shapes |= {b + "norm1.weight": (c,), b + "norm1.bias": (c,), b + "norm2.weight": (c,),
+                       b + "norm2.bias": (c,), b + "attn.relative_position_bias_table": (169, h),
+                       b + "attn.relative_position_index": (49, 49), b + "attn.qkv.weight": (3 * c, c),
+                       b + "attn.qkv.bias": (3 * c,), b + "attn.proj.weight": (c, c), b + "attn.proj.bias": (c,),
+                       b + "mlp.fc1.weight": (4 * c, c), b + "mlp.fc1.bias": (4 * c,),
+                       b + "mlp.fc2.weight": (c, 4 * c), b + "mlp.fc2.bias": (c,)}
+            if j % 2 and i < 3:
+                shapes[b + "attn_mask"] = (max(1, (56 // 2**i // 7) ** 2), 49, 49)
+        if i < 3:
+            shapes |= {f"layers.{i}.downsample.reduction.weight": (2 * c, 4 * c),
+                       f"layers.{i}.downsample.norm.weight": (4 * c,), f"layers.{i}.downsample.norm.bias": (4 * c,)}
+    return {k: torch.full(s, float(n)) for n, (k, s) in enumerate(sorted(shapes.items()))}
+
+
+@pytest.mark.parametrize("layout", ["microsoft", "timm"])
+def test_a_swin_t_checkpoint_of_the_standard_layout_loads_every_encoder_key(layout):
+    sd = _swin_t_checkpoint_from_the_spec()
+    if layout == "timm":
+        sd = to_timm_layout(sd)
+        sd["head.fc.weight"], sd["head.fc.bias"] = sd.pop("head.weight"), sd.pop("head.bias")
+    model = MaskedSwin(CameraConfig.paper())
+    report = load_swin_weights(model, {"model": sd})
+    assert report.layout == layout and report.missing == () and report.unexpected == ()
+    assert set(report.loaded) == set(model.state_dict())
+    assert all(re.search(r"relative_position_index|attn_mask|^head\.", k) for k in report.ignored)
+    own = model.state_dict()
+    for key in own:
+        src = key if layout == "microsoft" else next(iter(to_timm_layout({key: own[key]})))
+        assert torch.equal(own[key], sd[src]), key
