@@ -1,5 +1,6 @@
 """The LiDAR branch on its own: points -> voxels -> DynamicVFE -> mask -> SST encoder -> SST decoder
--> heads -> losses. Fusion later sits between :meth:`LidarBranch.encode_decode` and the heads.
+-> heads -> losses. In the full model (``models/unim2ae.py``) fusion sits between
+:meth:`LidarBranch.encode_decode` and heads of the fused volume's width.
 
 Axis names: ``P`` points, ``V`` real voxels, ``F`` fake voxels, ``N = V + F`` decoder voxels,
 ``V_u`` visible voxels, ``C`` channels, ``B`` batch.
@@ -96,7 +97,7 @@ class LidarBranch(nn.Module):
             vox.voxel_coords_bzyx, self.grid, batch_size, cfg.mask_ratio, cfg.fake_ratio, cfg.mask_mode, generator
         )
         vis = masking.visible_index
-        encoder_tokens = self.encoder(voxel_feats[vis], masking.coords_bzyx[vis])
+        encoder_tokens = self.encoder(voxel_feats.index_select(0, vis), masking.coords_bzyx[vis])
         feats = self.decoder(encoder_tokens, masking)
         targets = VoxelTargets.cat(
             [real_targets, VoxelTargets.empty(masking.num_fake, cfg.max_points_per_voxel, points.device)]

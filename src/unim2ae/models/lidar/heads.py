@@ -4,7 +4,7 @@ Each head is a per-voxel linear map (the official 1x1 Conv1d), callable on any `
 the SST decoder output when the branch runs alone, or the fused volume sampled at the decoder
 voxels once fusion sits in between.
 
-Occupancy class convention (differs from the official code, see fidelity L3): the logit is for
+Occupancy class convention (differs from the official code, see fidelity L1): the logit is for
 **"real, occupied voxel" = 1**, "fake / empty cell" = 0. The official head predicts the opposite
 class with a prior of 0.01 on "fake"; we start from the mirrored prior 0.99 on "real", so
 ``logit_ours = -logit_official`` and BCE is identical.
