@@ -153,6 +153,33 @@ def test_unloadable_tables_are_a_data_error(frame_copy, tmp_path):
         NuScenesIndex.build(frame_copy, "v1.0-mini", cache_dir=tmp_path)
 
 
+def test_keyframe_without_a_camera_names_the_table(frame_copy, tmp_path, real_expected):
+    table = frame_copy / "v1.0-mini" / "sample_data.json"
+    gone = real_expected["cameras"]["CAM_BACK"]["filename"]
+    table.write_text(json.dumps([r for r in json.loads(table.read_text()) if r["filename"] != gone]))
+    with pytest.raises(DataError, match="has no key-frame CAM_BACK image") as e:
+        NuScenesIndex.build(frame_copy, "v1.0-mini", cache_dir=tmp_path)
+    assert str(e.value).startswith(f"{table.resolve()}: ")
+
+
+def test_test_set_look_alike_without_annotations(frame_copy, tmp_path, paper_grid):
+    """Any version folder works; a test-set layout (no annotations) gives keyframes without boxes."""
+    from unim2ae.data.config import DataConfig
+    from unim2ae.data.dataset import PretrainDataset
+
+    tables = frame_copy / "v1.0-test"
+    (frame_copy / "v1.0-mini").rename(tables)
+    for name in ("sample_annotation", "instance"):
+        (tables / f"{name}.json").write_text("[]")
+    index = NuScenesIndex.build(frame_copy, "v1.0-test", cache_dir=tmp_path)
+    assert index.version == "v1.0-test" and len(index) == 1
+    k = index.keyframes[0]
+    assert k.boxes == () and len(k.cameras) == len(CAMERAS)
+    assert "test" in index.splits
+    s = PretrainDataset(index, DataConfig.tiny(), paper_grid, train=True, seed=0)[0]
+    assert s.boxes.shape == (0, 9) and s.labels.shape == (0,) and len(s.points) > 1000
+
+
 def test_sweep_chain_maps_sweep_onto_key(frame_with_sweep, tmp_path):
     root, expected, lag = frame_with_sweep
     k = NuScenesIndex.build(root, "v1.0-mini", cache_dir=tmp_path).keyframes[0]

@@ -105,13 +105,18 @@ def _cameras(nusc, sample: dict, lidar2global: np.ndarray, root: Path) -> tuple[
     out = []
     for name in CAMERAS:
         if name not in sample["data"]:
-            raise DataError(root, f"sample {sample['token']} has no {name} image in the tables")
+            raise DataError(
+                Path(nusc.table_root) / "sample_data.json", f"sample {sample['token']} has no key-frame {name} image"
+            )
         sd = nusc.get("sample_data", sample["data"][name])
         cam2ego, e2g = _pose(nusc, sd)
         cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
         k = np.asarray(cs["camera_intrinsic"], dtype=np.float64)
         if k.shape != (3, 3):
-            raise DataError(root / sd["filename"], f"calibrated_sensor {cs['token']} has no 3x3 camera_intrinsic")
+            raise DataError(
+                Path(nusc.table_root) / "calibrated_sensor.json",
+                f"calibrated_sensor {cs['token']} of {name} has no 3x3 camera_intrinsic",
+            )
         lidar2cam = invert_rigid(cam2ego) @ invert_rigid(e2g) @ lidar2global
         out.append(
             CameraRecord(
@@ -172,7 +177,9 @@ def keyframes_from_devkit(nusc, root: Path, max_sweeps: int) -> list[KeyframeRec
     out = []
     for sample in nusc.sample:
         if LIDAR not in sample["data"]:
-            raise DataError(root, f"sample {sample['token']} has no {LIDAR} sample_data")
+            raise DataError(
+                Path(nusc.table_root) / "sample_data.json", f"sample {sample['token']} has no key-frame {LIDAR} sweep"
+            )
         lidar_sd = nusc.get("sample_data", sample["data"][LIDAR])
         lidar2ego, ego2global = _pose(nusc, lidar_sd)
         lidar2global = ego2global @ lidar2ego
