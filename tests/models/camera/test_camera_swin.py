@@ -188,3 +188,12 @@ def test_paper_preset_is_swin_t():
     # Swin-T without its 1000-class head has 27 519 354 parameters
     assert sum(p.numel() for p in model.parameters()) == 27_519_354
     assert model.cfg.out_dim == 768 and model.cfg.stride == 32
+
+
+def test_paper_preset_on_a_256x704_camera_gives_44_visible_768_d_tokens():
+    model = MaskedSwin(CameraConfig.paper()).eval()
+    mask = random_grid_mask(1, (8, 22), 0.75, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        enc = model(torch.randn(1, 3, 256, 704), mask)
+    assert enc.grid_hw == (8, 22) and enc.tokens.shape == (1, 44, 768) and torch.equal(enc.mask, mask)
+    assert bool(torch.isfinite(enc.tokens).all())
