@@ -11,8 +11,10 @@ from nuscenes.utils.geometry_utils import points_in_box
 
 from unim2ae.data.nuscenes import CAMERAS, CATEGORY_TO_CLASS, CLASSES, NuScenesIndex
 from unim2ae.data.synthetic.camera import render
-from unim2ae.data.synthetic.lidar import LidarScan, noise_rng, scan
+from unim2ae.data.synthetic.lidar import LidarScan, beam_elevations, noise_rng, scan
+from unim2ae.data.synthetic.materials import CROSSWALK, MARK_WHITE, ROAD, STOP_LINE
 from unim2ae.data.synthetic.placement import build_world
+from unim2ae.data.synthetic.raycast import GROUND
 from unim2ae.data.synthetic.tables import TABLES
 from unim2ae.data.synthetic.writer import encode_jpeg, scene_start_us
 from unim2ae.geometry.transforms import rigid_matrix
@@ -127,6 +129,27 @@ def test_static_returns_of_every_sweep_lie_on_the_same_surfaces(synth_nusc, worl
         if seen_before is not None:
             assert len(prims & seen_before) >= 0.8 * min(len(prims), len(seen_before))
         seen_before = prims
+
+
+def test_ring_is_the_beam_and_intensity_follows_the_material(synth_nusc, world, synth_cfg):
+    """The file's 5th value is the beam (its elevation), the 4th the material's reflectivity."""
+    sd = synth_nusc.get("sample_data", synth_nusc.sample[0]["data"]["LIDAR_TOP"])
+    points, sweep = _replay(synth_nusc, sd, world, synth_cfg)
+    ring = points[:, 4].astype(np.int64)
+    assert np.array_equal(ring, points[:, 4]) and set(ring.tolist()) == set(range(synth_cfg.lidar.beams))
+    xyz = points[:, :3].astype(np.float64)
+    elevation = np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1]))
+    assert np.abs(elevation - beam_elevations(synth_cfg.lidar)[ring]).max() < 1e-4
+    intensity = points[:, 3]
+    assert intensity.min() >= 0 and intensity.max() <= 255 and np.array_equal(intensity, np.round(intensity))
+    ground = sweep.prim == GROUND
+    s2g = _sensor2global(synth_nusc, sd)
+    g_xy = xyz[ground] @ s2g[:2, :3].T + s2g[:2, 3]
+    material = world.ground.lookup(g_xy[:, 0], g_xy[:, 1])
+    paint = np.isin(material, (MARK_WHITE, CROSSWALK, STOP_LINE))
+    asphalt = material == ROAD
+    assert paint.sum() >= 20 and asphalt.sum() >= 200
+    assert intensity[ground][paint].mean() > 4 * intensity[ground][asphalt].mean()
 
 
 def test_boxes_contain_their_returns_and_num_lidar_pts_matches(synth_nusc, world, synth_cfg):

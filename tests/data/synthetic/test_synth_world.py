@@ -117,3 +117,16 @@ def test_obb_overlap_matches_polygon_intersection():
     )
     assert got.any() and not got.all()
     np.testing.assert_array_equal(got, want)
+
+
+def test_object_colours_vary_and_several_textures_are_used(worlds):
+    """Vehicles of one class get their own body colour (the largest part); parts use several patterns."""
+    by_class: dict[str, list] = {}
+    for w in worlds:
+        for o in w.objects:
+            by_class.setdefault(o.name, []).append(o)
+    for name in ("car", "truck", "bus", "motorcycle"):
+        bodies = [max(o.parts, key=lambda p: p.hx * p.hy * (p.z1 - p.z0)).color for o in by_class[name]]
+        assert len(bodies) >= 2 and len(set(bodies)) >= 0.8 * len(bodies), (name, bodies)
+    patterns = {p.pattern for objs in by_class.values() for o in objs for p in o.parts}
+    assert len(patterns) >= 4, patterns
