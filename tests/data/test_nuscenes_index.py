@@ -234,3 +234,17 @@ def test_velocity_is_rotated_into_the_lidar_frame(real_frame, real_expected, mon
         else:
             # the tables' float64 poses vs the float32 matrices of expected.json
             np.testing.assert_allclose(b.velocity, e["velocity_lidar"], atol=1e-5, err_msg=b.token)
+
+
+def test_ci_turns_a_missing_real_frame_into_a_failure(tmp_path):
+    """``.ci/run`` sets UNIM2AE_REQUIRE_REAL_FRAME=1; with it a real-frame test fails instead of skipping."""
+    import subprocess
+    import sys
+
+    repo = Path(__file__).resolve().parents[2]
+    assert "export UNIM2AE_REQUIRE_REAL_FRAME=1" in (repo / ".ci" / "run").read_text()
+    env = {**os.environ, "UNIM2AE_REAL_FRAME": str(tmp_path / "absent"), "UNIM2AE_REQUIRE_REAL_FRAME": "1"}
+    test = f"{Path(__file__).relative_to(repo)}::test_point_count"
+    cmd = [sys.executable, "-m", "pytest", test, "-q", "-p", "no:cacheprovider"]
+    proc = subprocess.run(cmd, cwd=repo, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and "real nuScenes frame not found" in proc.stdout, proc.stdout[-2000:]
