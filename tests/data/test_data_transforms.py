@@ -118,6 +118,26 @@ def test_draft_really_reduces_the_decode(real_index):
     assert img.size == (800, 450) and box == (0, 0, 800.0, 450.0)
 
 
+@pytest.mark.parametrize("draft, decoded", [(True, (800, 450)), (False, (1600, 900))])
+def test_dataset_decodes_at_reduced_size(real_index, paper_grid, monkeypatch, draft, decoded):
+    """The pipeline's JPEGs are decoded at 1/2 size in the test setting (768x432 <= 800x450), not in full."""
+    from dataclasses import replace
+
+    from unim2ae.data.dataset import PretrainDataset
+
+    sizes = []
+    resize = Image.Image.resize
+
+    def spy(self, *args, **kwargs):
+        sizes.append(self.size)
+        return resize(self, *args, **kwargs)
+
+    monkeypatch.setattr(Image.Image, "resize", spy)
+    cfg = replace(DataConfig.paper(), jpeg_draft=draft)
+    PretrainDataset(real_index, cfg, paper_grid, train=False)[0]
+    assert sizes == [decoded] * len(real_index.keyframes[0].cameras)
+
+
 def test_normalize_image():
     img = Image.new("RGB", (4, 2), (255, 0, 128))
     cfg = DataConfig.paper()
