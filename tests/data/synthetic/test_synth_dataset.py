@@ -75,6 +75,11 @@ def test_tables_load_through_the_devkit(synth_root, synth_nusc, synth_cfg):
     assert {CATEGORY_TO_CLASS[n] for n in names} == set(CLASSES)
     for m in nusc.map:
         assert (synth_root / m["filename"]).is_file()
+    # one ego_pose per sample_data (same timestamp), one calibrated_sensor per sensor (one scene here)
+    assert len({sd["ego_pose_token"] for sd in nusc.sample_data}) == len(nusc.sample_data) == len(nusc.ego_pose)
+    assert all(nusc.get("ego_pose", sd["ego_pose_token"])["timestamp"] == sd["timestamp"] for sd in nusc.sample_data)
+    assert len(nusc.sensor) == 1 + len(CAMERAS) == len(nusc.calibrated_sensor)
+    assert {c["sensor_token"] for c in nusc.calibrated_sensor} == {s["token"] for s in nusc.sensor}
     # a moving object has a devkit velocity, a parked one none
     speeds = [np.linalg.norm(nusc.box_velocity(a["token"])[:2]) for a in nusc.sample_annotation]
     assert max(speeds) > 2.0 and min(speeds) < 1e-6
