@@ -103,6 +103,10 @@ def test_same_seed_same_world_other_seed_other_world():
     np.testing.assert_array_equal(a.primitives_at(1.0).box_center, b.primitives_at(1.0).box_center)
     c = build_world(SyntheticConfig(seed=5), 1)
     assert len(c.objects) != len(a.objects) or not np.array_equal(c.object_poses(0.0), a.object_poses(0.0))
+    # scene i depends on (seed, i), not on how many scenes are written
+    d = build_world(SyntheticConfig(scenes=5), 1)
+    np.testing.assert_array_equal(d.primitives_at(1.0).box_center, a.primitives_at(1.0).box_center)
+    np.testing.assert_array_equal(d.object_poses(2.0), a.object_poses(2.0))
 
 
 def test_obb_overlap_matches_polygon_intersection():
