@@ -60,3 +60,23 @@ def test_vfe_matches_loop_and_shapes():
     shapes = [tuple(p.shape) for n, p in paper.named_parameters() if n.endswith("0.weight")]
     assert shapes == [(64, 11), (128, 128)]
     assert all(m.eps == 1e-3 and m.momentum == 0.01 for m in paper.modules() if isinstance(m, torch.nn.BatchNorm1d))
+
+
+def test_backward_is_bit_identical_with_two_threads():
+    # many points per voxel: a gather whose backward accumulates in thread order would differ run to run
+    pts, b = _cloud(n=30000, seed=3)
+    vox = voxelize(pts, b, GRID)
+    vfe = DynamicVFE(GRID, 5, (16, 32))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        grads = []
+        for _ in range(4):
+            vfe.zero_grad()
+            feats, _ = vfe(pts, vox)
+            feats.square().mean().backward()
+            grads.append([p.grad.clone() for p in vfe.parameters()])
+    finally:
+        torch.set_num_threads(threads)
+    for g in grads[1:]:
+        assert all(torch.equal(a, b) for a, b in zip(grads[0], g))
