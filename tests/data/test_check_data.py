@@ -113,3 +113,15 @@ def test_non_finite_points_and_wrong_image_size_are_named(frame_copy, tmp_path, 
     assert len(problems) == 2, problems
     assert any(f"{lidar}: 1 of {len(pts)} points have NaN or inf values (first at row 7)" in p for p in problems)
     assert any(f"{k.cameras[2].path}: image is 1600x900 but the tables say 800x450" in p for p in problems)
+
+
+def test_bad_box_names_the_annotation_table(frame_copy, tmp_path, capsys):
+    table = frame_copy / "v1.0-mini" / "sample_annotation.json"
+    rows = json.loads(table.read_text())
+    rows[4]["size"] = [0.0, 4.0, 1.5]
+    table.write_text(json.dumps(rows))
+    assert _run(frame_copy, tmp_path) == 1
+    out = capsys.readouterr().out
+    problem = f"PROBLEM sample {rows[4]['sample_token']}: {table.resolve()}: box {rows[4]['token']} "
+    assert any(line.startswith(problem) and "non-positive size" in line for line in out.splitlines()), out
+    assert "FAILED: 1 problem(s)" in out

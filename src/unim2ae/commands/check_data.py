@@ -17,6 +17,7 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     from collections import Counter
+    from pathlib import Path
 
     from unim2ae.data.errors import DataError
     from unim2ae.data.nuscenes import NuScenesIndex
@@ -32,9 +33,10 @@ def run(args) -> int:
         print(f"check-data: cannot index {args.dataroot} ({args.version}): {e}")
         return 1
 
+    tables_dir = Path(index.dataroot) / args.version
     problems, totals, bad, fewest = [], Counter(), 0, None
     for k in keyframes:
-        found, stats = validate_keyframe(k, decode_images=not args.no_decode)
+        found, stats = validate_keyframe(k, decode_images=not args.no_decode, tables_dir=tables_dir)
         for p in found:
             print(f"PROBLEM {p}")
         problems.extend(found)

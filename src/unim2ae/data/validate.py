@@ -10,6 +10,7 @@ positive sizes.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -65,11 +66,14 @@ def _points_in_image(xyz: np.ndarray, lidar2img: np.ndarray, width: int, height:
     return int(((u >= 0) & (u < width) & (v >= 0) & (v < height)).sum())
 
 
-def validate_keyframe(k: KeyframeRecord, decode_images: bool = True) -> tuple[list[Problem], KeyframeStats]:
+def validate_keyframe(
+    k: KeyframeRecord, decode_images: bool = True, tables_dir: str | Path | None = None
+) -> tuple[list[Problem], KeyframeStats]:
     """All problems of one keyframe, and what was checked.
 
     Args:
         decode_images: fully decode each JPEG (at 1/8 size via DCT scaling) to catch corrupt files.
+        tables_dir: the version folder; a bad box then names its ``sample_annotation.json``.
     """
     problems: list[Problem] = []
 
@@ -128,10 +132,11 @@ def validate_keyframe(k: KeyframeRecord, decode_images: bool = True) -> tuple[li
                 )
         in_image_counts.append(count)
 
+    box_table = None if tables_dir is None else Path(tables_dir) / "sample_annotation.json"
     for b in k.boxes:
         values = np.concatenate([b.center, b.size_lwh, [b.yaw]])
         if not np.isfinite(values).all() or (b.size_lwh <= 0).any():
-            add(None, f"box {b.token} ({b.category_name}) has non-finite values or a non-positive size: "
+            add(box_table, f"box {b.token} ({b.category_name}) has non-finite values or a non-positive size: "
                 f"centre {b.center.tolist()}, size {b.size_lwh.tolist()}, yaw {b.yaw}")
 
     stats = KeyframeStats(
