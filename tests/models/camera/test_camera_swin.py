@@ -197,3 +197,5 @@ def test_paper_preset_on_a_256x704_camera_gives_44_visible_768_d_tokens():
         enc = model(torch.randn(1, 3, 256, 704), mask)
     assert enc.grid_hw == (8, 22) and enc.tokens.shape == (1, 44, 768) and torch.equal(enc.mask, mask)
     assert bool(torch.isfinite(enc.tokens).all())
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.LayerNorm)]
+    assert len(norms) == 2 + 2 * 12 + 3 and all(m.eps == 1e-6 for m in norms)  # embed, final, blocks, merges

@@ -137,3 +137,15 @@ def test_a_swin_t_checkpoint_of_the_standard_layout_loads_every_encoder_key(layo
     for key in own:
         src = key if layout == "microsoft" else next(iter(to_timm_layout({key: own[key]})))
         assert torch.equal(own[key], sd[src]), key
+
+
+class _NotATensor:
+    """Pickled by reference: a ``weights_only=True`` load refuses it."""
+
+
+def test_pth_is_read_with_weights_only(tmp_path):
+    model = MaskedSwin(CameraConfig.tiny())
+    path = tmp_path / "swin.pth"
+    torch.save({"model": model.state_dict(), "extra": _NotATensor()}, path)
+    with pytest.raises(Exception, match="[Ww]eights only"):
+        load_swin_weights(MaskedSwin(CameraConfig.tiny()), path)
