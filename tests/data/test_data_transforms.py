@@ -34,6 +34,15 @@ def test_test_setting_matches_official_numbers():
     assert tiny.out_size == (352, 128) and tiny.crop[3] == tiny.resize_dims[1]
 
 
+def test_paper_config_is_the_official_pipeline():
+    """The numbers of the issue / reference §1.2, written out so a drift in the defaults is caught."""
+    cfg = DataConfig.paper()
+    assert cfg.image_size == (256, 704) and cfg.resize_lim == (0.44, 0.61) and cfg.bot_pct_lim == (0.0, 0.0)
+    assert cfg.flip_prob == 0.5 and cfg.rot_lim == (-0.3925, 0.3925) and cfg.scale_lim == (0.95, 1.05)
+    assert cfg.bev_flip_prob == 0.5 and cfg.num_sweeps == 9 and cfg.close_radius == 2.0
+    assert cfg.mean == (0.485, 0.456, 0.406) and cfg.std == (0.229, 0.224, 0.225)
+
+
 @pytest.mark.parametrize("cfg", [DataConfig.paper(), DataConfig.tiny()], ids=["paper", "tiny"])
 def test_random_image_aug_ranges(cfg):
     fh, fw = cfg.image_size

@@ -63,3 +63,12 @@ def test_homography_keeps_depth():
     p = np.array([4.0 * 2, 6.0 * 2, 2.0, 1.0])  # pixel (4, 6) at depth 2
     q = h @ p
     assert q[2] == 2.0 and q[0] / q[2] == pytest.approx(4 * 0.5 - 3) and q[1] / q[2] == pytest.approx(6 * 0.4 - 7)
+
+
+def test_lidar_aug_matrix_is_scale_flip_rotation_in_that_order():
+    np.testing.assert_allclose(lidar_aug_matrix(0.0, 1.0, True) @ [1.0, 2.0, 3.0, 1.0], [1.0, -2.0, 3.0, 1.0])
+    # Rz(pi/2) takes +x to +y, the flip to -y, the scale doubles it; z only scales
+    np.testing.assert_allclose(lidar_aug_matrix(np.pi / 2, 2.0, True) @ [1.0, 0, 0.5, 1.0], [0, -2.0, 1.0, 1.0],
+                               atol=1e-12)
+    m = lidar_aug_matrix(0.3, 1.04, False)
+    np.testing.assert_allclose(m[:3, :3].T @ m[:3, :3], 1.04**2 * np.eye(3), atol=1e-12)
