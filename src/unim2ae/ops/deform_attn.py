@@ -22,7 +22,7 @@ Two implementations, same signature, selected by ``impl`` in :func:`deform_attn`
   weight) and reduced by ``embedding_bag`` (a fused gather + weighted sum); a custom autograd Function
   with its own backward (``index_add`` into the value gradient, the fused per-sample-weight gradient
   of ``embedding_bag`` for the corner dot products, separable weights for the location gradient),
-  processed in query chunks of at most ``chunk_bytes`` of scatter rows. Nothing ``[B*H, Dh, Q, K]``-
+  processed in query chunks of at most ``chunk_bytes`` working set. Nothing ``[B*H, Dh, Q, K]``-
   sized is kept, so memory stays flat in ``Q`` (about 1/3 of the official layer at the MMIM size).
 """
 
@@ -36,10 +36,10 @@ import torch
 import torch.nn.functional as F
 
 Impl = Literal["auto", "reference", "gather"]
-# Small chunks on purpose: the per-chunk index math is ~100 elementwise ops on (n*H, Lv*K) planes;
-# keeping those planes under torch's intra-op grain (32k elements) runs them inline instead of as
-# parallel regions, which on a loaded CPU (threads descheduled) made 64 MiB chunks ~10x slower.
-DEFAULT_CHUNK_BYTES = 6 * 2**20
+# Working-set budget of one query chunk. The forward needs only corner indices and weights per query
+# (no Dh factor), so its chunks are ~Dh times larger; few large ops also suffer least from the
+# thread wake-up stalls of a loaded CPU. The backward's chunks are bounded by the scatter rows.
+DEFAULT_CHUNK_BYTES = 32 * 2**20
 
 
 def _check(value, spatial_shapes, level_start, sampling_locations, attention_weights) -> None:
@@ -211,10 +211,9 @@ def _num_corners(spatial_shapes: torch.Tensor) -> int:
     return 2 ** int((spatial_shapes > 1).any(0).sum())
 
 
-def _chunks(B: int, Q: int, H: int, J: int, Dh: int, elem: int, chunk_bytes: int):
-    """Yield ``(b, q0, q1)`` query ranges so the per-chunk ``(n*H*J, Dh)`` scatter tensor stays under budget."""
-    per_query = max(1, H * J * Dh * elem)
-    step = max(1, chunk_bytes // per_query)
+def _chunks(B: int, Q: int, per_query_bytes: int, chunk_bytes: int):
+    """Yield ``(b, q0, q1)`` query ranges whose working set (``per_query_bytes`` each) fits ``chunk_bytes``."""
+    step = max(1, chunk_bytes // max(1, per_query_bytes))
     for b in range(B):
         for q0 in range(0, Q, step):
             yield b, q0, min(Q, q0 + step)
@@ -243,7 +242,8 @@ class _GatherDeformAttn(torch.autograd.Function):
         flat_v = value.permute(0, 2, 1, 3).reshape(B * H * S, Dh)  # head-major rows
         out = value.new_empty(B, Q, H, Dh)
         heads = torch.arange(H, device=value.device)
-        for b, q0, q1 in _chunks(B, Q, H, C * M, Dh, value.element_size(), chunk_bytes):
+        # forward working set per query: corner indices (int64) + weights, H * C * M each (no Dh factor)
+        for b, q0, q1 in _chunks(B, Q, H * C * M * (8 + value.element_size()), chunk_bytes):
             n = q1 - q0
             base = ((b * H + heads) * S).expand(n, H)
             cs = _corner_terms(loc[b, q0:q1], spatial_shapes, level_start, base)
@@ -268,7 +268,8 @@ class _GatherDeformAttn(torch.autograd.Function):
         grad_loc = torch.zeros_like(loc) if need_loc else None
         grad_attn = torch.zeros_like(attn) if need_attn else None
         heads = torch.arange(H, device=value.device)
-        for b, q0, q1 in _chunks(B, Q, H, C * M, Dh, value.element_size(), ctx.chunk_bytes):
+        # backward: the (n*H*C*M, Dh) rows scattered into the value gradient dominate
+        for b, q0, q1 in _chunks(B, Q, H * C * M * Dh * value.element_size(), ctx.chunk_bytes):
             n, R = q1 - q0, (q1 - q0) * H
             base = ((b * H + heads) * S).expand(n, H)
             cs = _corner_terms(loc[b, q0:q1], spatial_shapes, level_start, base)
