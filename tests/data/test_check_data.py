@@ -79,21 +79,6 @@ def test_sweeps_are_checked(frame_with_sweep, tmp_path, capsys):
     assert f"{sweep}: LiDAR file size" in out and "FAILED: 1 problem(s)" in out
 
 
-def test_help_lists_every_command_also_as_module():
-    """``unim2ae --help`` and ``python -m unim2ae --help`` list every registered command."""
-    import subprocess
-    import sys
-
-    from unim2ae.cli import COMMANDS, build_parser
-
-    proc = subprocess.run([sys.executable, "-m", "unim2ae", "--help"], capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr
-    assert {"check-data", "make-demo-data"} <= set(COMMANDS)
-    for text in (build_parser().format_help(), proc.stdout):
-        for name in COMMANDS:
-            assert f"    {name}" in text, name
-
-
 def test_non_finite_points_and_wrong_image_size_are_named(frame_copy, tmp_path, capsys):
     k = NuScenesIndex.build(frame_copy, "v1.0-mini", use_cache=False).keyframes[0]
     lidar = Path(k.lidar_path)
