@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 from toy_pretrain import ToyDataset, build_toy_model, toy_config
@@ -170,3 +172,52 @@ def test_resolve_amp():
     assert resolve_amp("auto", cpu).name == "fp32" and not resolve_amp("auto", cpu).scaler
     assert resolve_amp("bf16", cpu).name == "bf16" and not resolve_amp("bf16", cpu).scaler
     assert resolve_amp("fp16", cpu).scaler and resolve_amp("off", cpu).dtype is None
+
+
+class _EpochDataset(ToyDataset):
+    """Like ``PretrainDataset``: its own per-(seed, epoch, index) generator, set through ``set_epoch``
+    (which runs inside the worker process that loads the sample)."""
+
+    def __init__(self, n: int = 4) -> None:
+        super().__init__(n=n, augment=False)
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __getitem__(self, i: int):
+        s = super().__getitem__(i)
+        rng = np.random.default_rng((7, self.epoch, i))
+        points = s.points * float(rng.uniform(0.5, 1.5))
+        return replace(s, points=points, token=f"e{self.epoch}/i{i}/{float(points.sum()):.6f}")
+
+
+class _Recorder(torch.nn.Module):
+    """The toy model, remembering the sample tokens of every batch it sees (in the main process)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.inner, self.seen = _model(), []
+
+    def forward(self, batch):
+        self.seen.append(list(batch.tokens))
+        return self.inner(batch)
+
+
+def test_persistent_workers_get_each_epoch_and_fresh_augmentation(tmp_path):
+    # 4 samples, batch 2 -> 2 steps per epoch; 6 steps = 3 epochs through the same 2 persistent workers
+    runs = {}
+    for name, kw in {"w0": dict(num_workers=0), "persistent": dict(num_workers=2, persistent_workers=True)}.items():
+        model = _Recorder()
+        result, _ = _run(tmp_path, name, model=model, dataset=_EpochDataset(), steps=6, **kw)
+        runs[name] = (_losses(result), model.seen)
+    assert runs["w0"] == runs["persistent"]  # same samples, same augmentation, same losses
+    seen = runs["persistent"][1]
+    epochs = [{tok.split("/")[0] for batch in seen[2 * e:2 * e + 2] for tok in batch} for e in range(3)]
+    assert epochs == [{"e0"}, {"e1"}, {"e2"}]  # the epoch reached the workers every epoch
+    by_index = {}
+    for batch in seen:
+        for tok in batch:
+            _, i, value = tok.split("/")
+            by_index.setdefault(i, []).append(value)
+    assert len(by_index) == 4 and all(len(set(v)) == 3 for v in by_index.values())  # fresh every epoch
