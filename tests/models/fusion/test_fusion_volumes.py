@@ -75,6 +75,8 @@ def test_camera_volume_reaches_the_lidar_volume_shape():
     assert out.shape == (1, cfg.volume_dim, 8, 8, 2)
     with pytest.raises(ValueError, match="cameras"):
         m(torch.randn(3, 10, 2, 2), torch.eye(4).repeat(1, 3, 1, 1), (64, 64))
+    with pytest.raises(ValueError, match="not a uniform stride"):  # (u/W, v/H) would miss the map
+        m(torch.randn(2, 10, 2, 2), lidar2img, (64, 72))
 
 
 def test_msda_offset_init_matches_official_formula():

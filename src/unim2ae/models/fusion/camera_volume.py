@@ -23,6 +23,7 @@ from unim2ae.geometry.projection import in_image, project_points
 from unim2ae.geometry.voxel_grid import VoxelGrid
 from unim2ae.models.fusion.config import FusionConfig
 from unim2ae.models.fusion.deformable import DeformableAttention
+from unim2ae.models.fusion.to_tokens import feature_stride
 
 
 # ---- geometry ----------------------------------------------------------------------------------
@@ -179,6 +180,9 @@ class CameraToVolume(nn.Module):
             raise ValueError(f"CameraToVolume: {grid.shape[0]} feature maps and lidar2img {tuple(lidar2img.shape)} "
                              f"for a model built for {self.cfg.num_cameras} cameras")
         h, w = grid.shape[-2:]
+        # the reference points are normalised by the image's (W, H); they address the feature map only
+        # when it covers the image exactly (stride = H / h = W / w)
+        feature_stride(image_hw, (h, w))
         keys = self.transfer(grid).flatten(2).transpose(1, 2).reshape(B, Ncam, h * w, -1)
         keys = keys + self.cams_embeds[None, :, None, :] + self.level_embeds[None, :, None, :]
         hits = self.hits(lidar2img, image_hw)
