@@ -81,3 +81,15 @@ def test_real_tensorboard_event_files(tmp_path):
     acc.Reload()
     assert "train/loss" in acc.Tags()["scalars"]
     assert [(e.step, e.value) for e in acc.Scalars("train/loss")] == [(1, 3.0), (2, 2.0), (3, 1.5)]
+
+
+def test_progress_bar_shows_loss_lr_samples_per_s_and_eta(tmp_path, capsys):
+    log = RunLogger(tmp_path, total_steps=8, start_step=2, progress=True)
+    for s in range(3, 6):
+        log.log_step({**_rec(s, loss=0.5), "samples_per_s": 3.25}, write=False)
+    log.close()
+    bar = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()[-1]
+    assert "5/8" in bar, bar
+    assert "loss=0.5000" in bar and "lr=1.00e-03" in bar and "samples/s=3.2" in bar, bar
+    elapsed, remaining = bar.split("[", 1)[1].split(",")[0].split("<")  # tqdm's [elapsed<ETA, rate]
+    assert remaining.strip() not in ("", "?"), bar

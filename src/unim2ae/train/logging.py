@@ -97,8 +97,9 @@ class RunLogger:
             return
         if self._bar is not None:
             self._bar.update(record["step"] - self._bar.n)
-            self._bar.set_postfix(loss=f"{record['loss']:.4f}", lr=f"{record['lr']:.2e}",
-                                  sps=f"{record['samples_per_s']:.1f}", refresh=False)
+            # tqdm itself shows elapsed<remaining (the ETA) and steps/s
+            self._bar.set_postfix({"loss": f"{record['loss']:.4f}", "lr": f"{record['lr']:.2e}",
+                                   "samples/s": f"{record['samples_per_s']:.1f}"}, refresh=False)
         if write:
             self._write({**record, "eta_s": self.eta_s(record["step"])})
             if self._tb is not None:
