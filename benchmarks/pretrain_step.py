@@ -3,8 +3,11 @@
 Per forward stage (the model's own named steps, in the order of ``UniM2AE.forward``): seconds,
 FLOPs (``torch.utils.flop_counter.FlopCounterMode``) and achieved FLOP/s; then backward and the
 optimizer step as a whole. Timings and FLOP counts come from two separate passes on the same batch
-and masks (counting slows every op). Peak memory = growth of the process's peak resident set size
-(``ru_maxrss``) over the timed step, after the model, optimizer state and batch exist.
+and masks (counting slows every op). Peak memory of the step = growth of the process's peak resident
+set size (``ru_maxrss``) over the timed step, after the model, optimizer state and batch exist; per
+stage = the highest resident set size seen during the stage (``/proc/self/statm`` sampled every
+2 ms by a thread) minus the one at its start, i.e. what the stage needs on top of what is held (memory the
+allocator freed earlier and hands out again does not show, so later stages read low).
 FlopCounterMode has no formula for ``embedding_bag`` / ``grid_sample`` / ``index_add``, so the
 deformable-attention sampling, scatters and gathers are not in the FLOP column (matmuls and convs are).
 
@@ -21,6 +24,7 @@ import contextlib
 import os
 import resource
 import sys
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -35,6 +39,36 @@ from unim2ae.models.unim2ae import UniM2AE
 from unim2ae.presets import preset
 
 DEFAULT_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "nuscenes-real-frame"
+
+
+class RssPeak:
+    """Resident set size (bytes) sampled by a background thread; ``mark()`` starts a new window."""
+
+    def __init__(self, interval_s: float = 0.002) -> None:
+        self.page = os.sysconf("SC_PAGE_SIZE")
+        self.interval_s = interval_s
+        self.peak = self.start = self.now()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._poll, daemon=True)
+        self._thread.start()
+
+    def now(self) -> int:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * self.page
+
+    def _poll(self) -> None:
+        while not self._stop.wait(self.interval_s):
+            self.peak = max(self.peak, self.now())
+
+    def mark(self) -> None:
+        self.start = self.peak = self.now()
+
+    def growth_mib(self) -> float:
+        return (max(self.peak, self.now()) - self.start) / 2**20
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
 
 
 def load_batch(root: Path, name: str, grid, cache: Path):
@@ -94,18 +128,26 @@ def main() -> int:
         opt.state[p_]["exp_avg_sq"] = torch.zeros_like(p_)
 
     seconds: dict[str, float] = {}
+    stage_mib: dict[str, float] = {}
+    rss = RssPeak() if os.path.exists("/proc/self/statm") else None
 
     @contextlib.contextmanager
     def timed(name):
+        if rss is not None:
+            rss.mark()
         t0 = time.perf_counter()
         yield
         seconds[name] = time.perf_counter() - t0
+        if rss is not None:
+            stage_mib[name] = rss.growth_mib()
 
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0 = time.perf_counter()
     step(model, opt, batch, 0, timed)
     total = time.perf_counter() - t0
     peak_mib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024
+    if rss is not None:
+        rss.close()
 
     flops: dict[str, int] = {}
     if not args.no_flops:
@@ -121,10 +163,12 @@ def main() -> int:
     print(f"preset: {args.preset}, batch 1, {n_pts} points, {n_img} images {tuple(batch.images.shape[-2:])}, "
           f"threads {args.threads}, params {sum(p_.numel() for p_ in model.parameters()) / 1e6:.2f}M")
     for name, s in seconds.items():
-        extra = ""
+        print(f"{name}_seconds: {s:.3f}")
+        if name in stage_mib:
+            print(f"{name}_peak_growth_mib: {stage_mib[name]:.0f}")
         if name in flops:
-            extra = f"  {flops[name] / 1e9:10.2f} GFLOP  {flops[name] / max(s, 1e-9) / 1e9:8.2f} GFLOP/s"
-        print(f"{name + '_seconds:':32s} {s:8.3f}{extra}")
+            print(f"{name}_gflop: {flops[name] / 1e9:.2f}")
+            print(f"{name}_gflop_per_s: {flops[name] / max(s, 1e-9) / 1e9:.2f}")
     print(f"stage_sum_seconds: {sum(seconds.values()):.3f}")
     print(f"step_seconds: {total:.3f}")
     print(f"peak_memory_mib: {peak_mib:.0f}")
