@@ -43,3 +43,12 @@ def test_build_adamw_official_hyper_parameters():
     g = opt.param_groups[0]
     assert g["betas"] == (0.95, 0.99) and g["weight_decay"] == 1e-3 and g["lr"] == 2.5e-4
     assert isinstance(opt, torch.optim.AdamW)
+
+
+def test_paper_train_preset_holds_the_official_numbers():
+    from unim2ae.train.config import train_preset
+
+    c = train_preset("paper")  # reference §7
+    assert (c.lr, c.betas, c.weight_decay, c.exempt_norm_bias_embed) == (2.5e-4, (0.95, 0.99), 1e-3, False)
+    assert (c.warmup_steps, c.warmup_ratio, c.min_lr_ratio, c.clip_grad_norm) == (1000, 0.1, 1e-7, 35.0)
+    assert (c.epochs, c.batch_size, c.keep_last, c.log_interval, c.loss_scale_init) == (200, 2, 5, 50, 32.0)
