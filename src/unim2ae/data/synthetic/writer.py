@@ -26,7 +26,7 @@ from unim2ae.data.synthetic.lidar import noise_rng, scan
 from unim2ae.data.synthetic.maps import map_json, map_json_path, semantic_prior_png
 from unim2ae.data.synthetic.placement import build_world
 from unim2ae.data.synthetic.rig import CAMERAS, LIDAR, SensorSpec
-from unim2ae.data.synthetic.tables import fixed_tables, token, visibility_token, write_tables, yaw_quaternion
+from unim2ae.data.synthetic.tables import TABLES, fixed_tables, token, visibility_token, write_tables, yaw_quaternion
 from unim2ae.data.synthetic.world import World
 from unim2ae.geometry.transforms import rigid_matrix
 
@@ -308,21 +308,8 @@ def _write_dataset(out: Path, cfg: SyntheticConfig, progress: Callable[[str], No
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"{out}: exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
-    tables: dict[str, list[dict]] = {
-        name: []
-        for name in (
-            "calibrated_sensor",
-            "ego_pose",
-            "instance",
-            "log",
-            "map",
-            "sample",
-            "sample_annotation",
-            "sample_data",
-            "scene",
-        )
-    }
-    tables.update(fixed_tables(cfg.seed))
+    fixed = fixed_tables(cfg.seed)
+    tables: dict[str, list[dict]] = {name: fixed.get(name, []) for name in TABLES}
     for i in range(cfg.scenes):
         write_scene(out, cfg, i, tables, progress)
         if progress:
