@@ -27,6 +27,20 @@ def test_camera_grid_has_one_row_per_camera(tmp_path):
         viz.plot_camera_reconstruction(imgs, removed[:2], imgs, MEAN, STD, tmp_path / "bad.png")
 
 
+def test_camera_row_is_original_masked_reconstruction_and_pasted():
+    torch.manual_seed(0)
+    img, rec = torch.randn(3, 32, 64) * 0.3, torch.randn(3, 32, 64) * 0.3
+    removed = torch.zeros(32, 64, dtype=torch.bool)
+    removed[:, 32:] = True  # the right half removed
+    orig, masked, recon, pasted = viz.camera_panels(img, removed, rec, MEAN, STD)
+    np.testing.assert_array_equal(orig, viz.denormalize(img, MEAN, STD))
+    np.testing.assert_array_equal(recon, viz.denormalize(rec, MEAN, STD))
+    np.testing.assert_array_equal(masked[:, :32], orig[:, :32])
+    assert (masked[:, 32:] == 0.5).all()
+    np.testing.assert_array_equal(pasted[:, :32], orig[:, :32])
+    np.testing.assert_array_equal(pasted[:, 32:], recon[:, 32:])
+
+
 def test_denormalize_inverts_normalisation():
     rgb = torch.rand(3, 4, 5) * 255
     norm = (rgb - torch.tensor(MEAN)[:, None, None]) / torch.tensor(STD)[:, None, None]

@@ -52,6 +52,18 @@ def denormalize(img, mean: Sequence[float], std: Sequence[float]) -> np.ndarray:
     return np.clip(x, 0.0, 1.0)
 
 
+def camera_panels(image, removed, recon, mean: Sequence[float], std: Sequence[float]) -> tuple[np.ndarray, ...]:
+    """The four pictures of one camera row, each ``(H, W, 3)`` in [0, 1]: original, masked (removed
+    patches grey), reconstruction, reconstruction with the visible patches pasted back.
+
+    Args: image, recon ``(3, H, W)`` normalised; removed ``(H, W)`` bool, True on removed pixels.
+    """
+    orig = denormalize(image, mean, std)
+    rec = denormalize(recon, mean, std)
+    m = _np(removed).astype(bool)[..., None]
+    return orig, np.where(m, 0.5, orig), rec, np.where(m, rec, orig)
+
+
 def plot_camera_reconstruction(
     images,
     removed,
@@ -83,12 +95,7 @@ def plot_camera_reconstruction(
     axes = fig.subplots(ncam, 4, squeeze=False)
     cols = ("original", "masked", "reconstruction", "reconstruction + visible")
     for i in range(ncam):
-        orig = denormalize(images[i], mean, std)
-        rec = denormalize(recon[i], mean, std)
-        m = removed[i][..., None]
-        masked = np.where(m, 0.5, orig)  # removed patches shown grey
-        pasted = np.where(m, rec, orig)
-        for j, pic in enumerate((orig, masked, rec, pasted)):
+        for j, pic in enumerate(camera_panels(images[i], removed[i], recon[i], mean, std)):
             ax = axes[i, j]
             ax.imshow(pic, interpolation="nearest")
             ax.set_xticks([])
