@@ -88,8 +88,8 @@ def test_weighted_sum_rejects_unknown_and_missing_names():
         preset("huge")
 
 
-def _official_fusion_counts() -> dict[str, int]:
-    """Parameter counts of the official fusion parts, written out from reference §2.6-§6 and §13."""
+def _official_counts() -> dict[str, int]:
+    """Parameter counts of every official component, written out by hand from reference §2-§6 and §13."""
     conv3 = 27
     deblock_lidar = 128 * 192 * conv3 + 2 * 192  # Conv3d 128->192 (no bias) + GN
     D, F = 256, 512
@@ -100,7 +100,15 @@ def _official_fusion_counts() -> dict[str, int]:
     C, Fm = 192, 768
     mmim_layer = (C * 192 + 192) + (C * 64 + 64) + 2 * (C * C + C) + 2 * C + (C * Fm + Fm + Fm * C + C) + 2 * C
     mmim = 3 * mmim_layer + 2 * C  # + level_encoding
+    sst_layer = (3 * 128 * 128 + 3 * 128) + (128 * 128 + 128) + (128 * 256 + 256 + 256 * 128 + 128) + 2 * 256
+    vit_block = 2 * 1024 + (512 * 1536 + 1536) + (512 * 512 + 512) + (512 * 2048 + 2048 + 2048 * 512 + 512)
     return {
+        "lidar.vfe": (11 * 64 + 2 * 64) + (128 * 128 + 2 * 128),  # §2.2: Linear (no bias) + BN, twice
+        "lidar.encoder": 16 * sst_layer,  # §2.4: 8 blocks x 2 post-norm layers, 128-d, FFN 256
+        "lidar.decoder": 12 * sst_layer + 128,  # §2.5: 6 blocks x 2 layers + the mask token
+        "camera.encoder": 28_288_354 - (768 * 1000 + 1000),  # the standard Swin-T, without its ImageNet head
+        "camera.grid": 768,  # the camera mask token
+        "camera.decoder": (768 * 512 + 512) + vit_block + 1024 + (512 * 3072 + 3072),  # §3.2 (fixed pos. embed)
         "lidar_to_volume": deblock_lidar,
         "camera_to_volume": vt,
         "mmim": mmim,
@@ -113,8 +121,10 @@ def test_paper_preset_builds_with_the_official_parameter_counts():
     model = UniM2AE(paper())
     counts = model.parameter_counts()
     print({k: f"{v / 1e6:.3f}M" for k, v in counts.items()}, f"total {sum(counts.values()) / 1e6:.2f}M")
-    for name, want in _official_fusion_counts().items():
-        assert counts[name] == want, (name, counts[name], want)
+    want = _official_counts()
+    assert set(counts) == set(want)
+    for name in want:
+        assert counts[name] == want[name], (name, counts[name], want[name])
     assert model.camera_to_volume.camera_grid.grid_size == (100, 100, 1)
     assert model.volume_grid.grid_size == (200, 200, 2)
 
