@@ -34,6 +34,11 @@ def _wake_zero_init(model: torch.nn.Module) -> None:
 
 
 def test_tiny_forward_backward_every_parameter_gets_a_gradient(tiny_batch):
+    # at the official init every parameter is in the graph (DDP runs with find_unused_parameters=False)
+    model = UniM2AE(tiny())
+    model(tiny_batch, generator=torch.Generator().manual_seed(0)).loss.backward()
+    unused = [n for n, p in model.named_parameters() if p.grad is None]
+    assert not unused, unused
     model = UniM2AE(tiny())
     _wake_zero_init(model)
     out = model(tiny_batch, generator=torch.Generator().manual_seed(0))
