@@ -82,9 +82,16 @@ def test_gather_matches_reference_outputs_and_grads(d):
 
 def test_gather_chunking_does_not_change_result():
     value, shapes, starts, loc, attn = _inputs(3, B=2, Q=9)
-    whole = deform_attn_gather(value, shapes, starts, loc, attn)
-    tiny_chunks = deform_attn_gather(value, shapes, starts, loc, attn, chunk_bytes=1)  # one query per chunk
-    torch.testing.assert_close(whole, tiny_chunks)
+    results = []
+    for chunk_bytes in (None, 1, 4000):  # default (one chunk), one query per chunk, 5 queries per chunk
+        v, lc, a = (t.clone().requires_grad_(True) for t in (value, loc, attn))
+        kw = {} if chunk_bytes is None else {"chunk_bytes": chunk_bytes}
+        out = deform_attn_gather(v, shapes, starts, lc, a, **kw)
+        (out * torch.linspace(-1, 1, out.numel()).view(out.shape)).sum().backward()  # chunked backward too
+        results.append((out.detach(), v.grad, lc.grad, a.grad))
+    for other in results[1:]:
+        for got, want in zip(other, results[0]):
+            torch.testing.assert_close(got, want)
 
 
 @pytest.mark.parametrize("d", [2, 3, "3z1"])
