@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from timing import best_time  # noqa: E402
 from window_attention import synthetic_voxels  # noqa: E402
 
 import unim2ae.models.lidar.sst as sst_module  # noqa: E402
@@ -55,24 +56,13 @@ def main() -> None:
         out = dec(tokens, masking)
         out.pow(2).mean().backward()
 
-    def timed(repeats: int) -> float:
-        best = float("inf")
-        for _ in range(repeats):
-            if dev == "cuda":
-                torch.cuda.synchronize()
-            t = time.perf_counter()
-            step()
-            if dev == "cuda":
-                torch.cuda.synchronize()
-            best = min(best, time.perf_counter() - t)
-        return best
 
     if dev == "cuda":
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     step()  # warm-up (counted in the peak)
-    best = timed(args.repeats)
+    best = best_time(step, args.repeats, dev)
     if dev == "cuda":
         peak_mb = torch.cuda.max_memory_allocated() / 2**20
     else:
@@ -81,7 +71,7 @@ def main() -> None:
     if not args.no_loop:
         sst_module.window_attention = window_attention_reference  # same model, per-window loop core
         try:
-            loop = timed(1)
+            loop = best_time(step, 1, dev)
         finally:
             sst_module.window_attention = window_attention
     t = time.perf_counter()

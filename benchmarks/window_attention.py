@@ -14,6 +14,7 @@ import argparse
 import time
 
 import torch
+from timing import best_time
 
 from unim2ae.ops.window_attention import plan_windows, window_attention, window_attention_reference, window_ids
 
@@ -33,18 +34,6 @@ def synthetic_voxels(n: int, grid_xyz=(200, 200, 2), batch: int = 1, seed: int =
         )
     return torch.cat(rows)
 
-
-def timed(fn, repeats: int, device: str) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        if device == "cuda":
-            torch.cuda.synchronize()
-        t = time.perf_counter()
-        fn()
-        if device == "cuda":
-            torch.cuda.synchronize()
-        best = min(best, time.perf_counter() - t)
-    return best
 
 
 def main() -> None:
@@ -72,8 +61,8 @@ def main() -> None:
 
         return run
 
-    fast = timed(step(window_attention), args.repeats, args.device)
-    loop = timed(step(window_attention_reference), max(1, args.repeats - 1), args.device)
+    fast = best_time(step(window_attention), args.repeats, args.device)
+    loop = best_time(step(window_attention_reference), max(1, args.repeats - 1), args.device)
     sizes = {b.length: b.num_windows for b in plan.buckets}
     print(f"device: {args.device}; tokens {L}; windows {plan.num_windows}; windows per bucket {sizes}")
     print(f"plan_ms: {plan_s * 1e3:.1f}")
