@@ -1,1 +1,1 @@
-"""train."""
+"""Pre-training: loop, optimiser and schedule, checkpoints, distributed (torchrun), logging, export."""
