@@ -22,25 +22,17 @@ def _hashes(root: Path) -> dict[str, str]:
     }
 
 
+def _argv(out: Path, samples: int, size: tuple[int, int], azimuth: int, seed: int | None = None) -> list[str]:
+    """A quiet one-scene ``make-demo-data`` command line."""
+    argv = ["make-demo-data", str(out), "--scenes", "1", "--samples-per-scene", str(samples)]
+    if seed is not None:
+        argv += ["--seed", str(seed)]
+    return argv + ["--image-size", str(size[0]), str(size[1]), "--azimuth-steps", str(azimuth), "--quiet"]
+
+
 def test_command_rebuild_is_byte_identical(synth_root, synth_cfg, tmp_path, capsys):
-    w, h = synth_cfg.camera.image_size
     out = tmp_path / "again"
-    argv = [
-        "make-demo-data",
-        str(out),
-        "--scenes",
-        "1",
-        "--samples-per-scene",
-        "2",
-        "--seed",
-        str(synth_cfg.seed),
-        "--image-size",
-        str(w),
-        str(h),
-        "--azimuth-steps",
-        str(synth_cfg.lidar.azimuth_steps),
-        "--quiet",
-    ]
+    argv = _argv(out, 2, synth_cfg.camera.image_size, synth_cfg.lidar.azimuth_steps, seed=synth_cfg.seed)
     assert main(argv) == 0
     assert "1 scenes, 2 samples, 20 LiDAR sweeps, 12 images" in capsys.readouterr().out
     a, b = _hashes(synth_root), _hashes(out)
@@ -49,24 +41,8 @@ def test_command_rebuild_is_byte_identical(synth_root, synth_cfg, tmp_path, caps
 
 
 def test_another_seed_changes_the_data(synth_cfg, tmp_path):
-    w, h = synth_cfg.camera.image_size
     out = tmp_path / "other"
-    argv = [
-        "make-demo-data",
-        str(out),
-        "--scenes",
-        "1",
-        "--samples-per-scene",
-        "1",
-        "--seed",
-        "7",
-        "--image-size",
-        str(w),
-        str(h),
-        "--azimuth-steps",
-        "64",
-        "--quiet",
-    ]
+    argv = _argv(out, 1, synth_cfg.camera.image_size, 64, seed=7)
     assert main(argv) == 0
     lidar = sorted((out / "samples" / "LIDAR_TOP").iterdir())
     assert len(lidar) == 1 and len(list((out / "sweeps" / "LIDAR_TOP").iterdir())) == 9
@@ -109,20 +85,7 @@ def test_missing_map_and_scene_are_named(synth_root, tmp_path):
 
 def test_existing_dataset_is_refused_unless_overwrite(tmp_path, capsys):
     out = tmp_path / "ds"
-    argv = [
-        "make-demo-data",
-        str(out),
-        "--scenes",
-        "1",
-        "--samples-per-scene",
-        "1",
-        "--image-size",
-        "32",
-        "18",
-        "--azimuth-steps",
-        "32",
-        "--quiet",
-    ]
+    argv = _argv(out, 1, (32, 18), 32)
     assert main(argv) == 0
     stale = out / "samples" / "LIDAR_TOP" / "stale.pcd.bin"
     stale.write_bytes(b"")
