@@ -1,0 +1,1 @@
+"""Fine-tuning the pre-trained encoders: BEV decoder (SECOND + FPN), detection (TransFusion) and its evaluation."""
