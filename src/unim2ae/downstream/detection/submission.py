@@ -137,7 +137,8 @@ def global_boxes_to_lidar(
 
     Args:
         translation ``(M, 3)``, size_wlh ``(M, 3)``, rotation_wxyz ``(M, 4)``, velocity ``(M, 2)`` (global).
-    The yaw is the box heading projected on the LiDAR x-y plane (pitch and roll are dropped).
+    The yaw is the box heading projected on the LiDAR x-y plane (pitch and roll are dropped); the velocity is
+    taken to lie in the LiDAR x-y plane. Both are exact for boxes made by :func:`lidar_boxes_to_global`.
     """
     from pyquaternion import Quaternion
 
@@ -151,8 +152,10 @@ def global_boxes_to_lidar(
     center = translation @ r.T + global2lidar[:3, 3]
     heading = np.stack([r @ Quaternion(q).rotation_matrix[:, 0] for q in rotation_wxyz]) if m else np.zeros((0, 3))
     yaw = np.arctan2(heading[:, 1], heading[:, 0])
-    v = np.concatenate([velocity, np.zeros((m, 1))], axis=1) @ r.T
-    return np.concatenate([center, size_wlh[:, [1, 0, 2]], yaw[:, None], v[:, :2]], axis=1)
+    # the devkit keeps the global (vx, vy) only; a project box moves in the LiDAR x-y plane, so the LiDAR
+    # (vx, vy) solves lidar2global[:2, :2] @ v_lidar = v_global exactly (undoes lidar_boxes_to_global)
+    v = np.linalg.solve(r.T[:2, :2], velocity.T).T if m else np.zeros((0, 2))
+    return np.concatenate([center, size_wlh[:, [1, 0, 2]], yaw[:, None], v], axis=1)
 
 
 # ---- submission ---------------------------------------------------------------------------------
