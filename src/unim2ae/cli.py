@@ -12,6 +12,7 @@ import sys
 
 # command name -> module under unim2ae.commands (keep sorted)
 COMMANDS: dict[str, str] = {
+    "build-gt-database": "build_gt_database",
     "check-data": "check_data",
     "demo": "demo",
     "export": "export",
