@@ -260,6 +260,8 @@ def test_bad_inputs_raise():
     head = TransFusionHead(TransFusionHeadConfig.tiny(), 24, coder)
     with pytest.raises(ValueError, match="feature_size"):
         head(torch.randn(1, 24, 12, 16))
+    with pytest.raises(ValueError, match="expected"):
+        head(torch.randn(1, 23, 16, 12))
     with pytest.raises(ValueError, match="not detection classes"):
         TransFusionHeadConfig(unsuppressed_classes=("person",))
     with pytest.raises(ValueError, match="divisible"):

@@ -192,6 +192,7 @@ class TransFusionHead(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.coder = coder
+        self.in_channels = in_channels
         self.feature_size: tuple[int, int] = tuple(int(n) for n in coder.feature_size)  # type: ignore[assignment]
         d, K, m = cfg.hidden_channel, NUM_CLASSES, cfg.bn_momentum
         if cfg.num_proposals > K * self.feature_size[0] * self.feature_size[1]:
@@ -213,7 +214,7 @@ class TransFusionHead(nn.Module):
 
     def init_weights(self) -> None:
         """§4.8: xavier-uniform on the decoder's >= 2-D parameters; the ConvModule-built convs (heatmap conv,
-        first conv of every prediction FFN) Kaiming-normal fan-out with zero bias; everything else PyTorch's."""
+        first conv of every prediction FFN; bias-free) Kaiming-normal fan-out; everything else PyTorch's."""
         for p in self.decoder.parameters():
             if p.dim() > 1:
                 nn.init.xavier_uniform_(p)
@@ -226,7 +227,9 @@ class TransFusionHead(nn.Module):
 
     def forward(self, feats: torch.Tensor) -> TransFusionOutput:
         """``feats [B, in_channels, X, Y]`` (the BEV decoder output) -> :class:`TransFusionOutput` (§4.3)."""
-        B, _, X, Y = feats.shape
+        if feats.dim() != 4 or feats.shape[1] != self.in_channels:
+            raise ValueError(f"TransFusionHead: expected [B, {self.in_channels}, X, Y], got {tuple(feats.shape)}")
+        X, Y = feats.shape[2:]
         if (X, Y) != self.feature_size:
             raise ValueError(f"TransFusionHead: feature map {(X, Y)} != the coder's feature_size {self.feature_size}")
         K, Q = NUM_CLASSES, self.cfg.num_proposals
