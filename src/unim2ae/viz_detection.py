@@ -260,7 +260,11 @@ def camera_detections_figure(images, lidar2img, boxes, labels, camera_names: Seq
     """
     from matplotlib.collections import LineCollection
 
-    imgs, l2i = _np(images), torch.as_tensor(lidar2img).float()
+    if isinstance(images, torch.Tensor) and images.dtype == torch.uint8:
+        imgs = images.detach().cpu().numpy()  # _np would turn it into floats in 0..255
+    else:
+        imgs = _np(images)
+    l2i = torch.as_tensor(lidar2img).float()
     if imgs.ndim != 4 or imgs.shape[1] != 3 or l2i.shape != (imgs.shape[0], 4, 4):
         raise ValueError(f"draw_camera_detections: images must be (Ncam, 3, H, W) and lidar2img (Ncam, 4, 4), got "
                          f"{imgs.shape} and {tuple(l2i.shape)}")
