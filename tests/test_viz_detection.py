@@ -14,6 +14,7 @@ from PIL import Image
 from unim2ae import viz_detection as vd
 from unim2ae.data.nuscenes import CAMERAS
 from unim2ae.downstream.detection.classes import DETECTION_CLASSES
+from unim2ae.downstream.detection.iou import box_corners_bev
 
 CAR, BUS, PED = (DETECTION_CLASSES.index(n) for n in ("car", "bus", "pedestrian"))
 W, H = 100, 80
@@ -56,13 +57,34 @@ def test_box_corners_by_hand_yaw_0_and_half_pi():
     boxes = torch.tensor([box(10, 5, 1, 4, 2, 1.5, 0.0), box(0, 0, 0, 4, 2, 2, math.pi / 2)])
     c = vd.box_corners_3d(boxes)
     assert c.shape == (2, 8, 3) and c.dtype == torch.float32
-    # yaw 0: front = +x, left = +y; bottom front-left, front-right, rear-right, rear-left, then the top
-    want0 = [[12, 6, 0.25], [12, 4, 0.25], [8, 4, 0.25], [8, 6, 0.25],
-             [12, 6, 1.75], [12, 4, 1.75], [8, 4, 1.75], [8, 6, 1.75]]
+    # yaw 0: front = +x, left = +y; bottom front-left, rear-left, rear-right, front-right, then the top
+    want0 = [[12, 6, 0.25], [8, 6, 0.25], [8, 4, 0.25], [12, 4, 0.25],
+             [12, 6, 1.75], [8, 6, 1.75], [8, 4, 1.75], [12, 4, 1.75]]
     # yaw pi/2: front = +y, left = -x
-    want1 = [[-1, 2, -1], [1, 2, -1], [1, -2, -1], [-1, -2, -1],
-             [-1, 2, 1], [1, 2, 1], [1, -2, 1], [-1, -2, 1]]
+    want1 = [[-1, 2, -1], [-1, -2, -1], [1, -2, -1], [1, 2, -1],
+             [-1, 2, 1], [-1, -2, 1], [1, -2, 1], [1, 2, 1]]
     torch.testing.assert_close(c, torch.tensor([want0, want1], dtype=torch.float32), atol=1e-5, rtol=0)
+
+
+def test_box_corners_follow_corner_order_and_box_corners_bev():
+    torch.manual_seed(1)
+    boxes = torch.randn(20, 9) * 10
+    boxes[:, 3:6] = boxes[:, 3:6].abs() + 0.1
+    c = vd.box_corners_3d(boxes)
+    torch.testing.assert_close(c[:, :4, :2], box_corners_bev(boxes))
+    torch.testing.assert_close(c[:, 4:, :2], c[:, :4, :2])
+    # brute force: centre + Rz(yaw) (signs * size / 2)
+    signs = torch.tensor(vd.CORNER_ORDER, dtype=torch.float32)
+    local = signs * boxes[:, None, 3:6] / 2
+    cos, sin = boxes[:, 6].cos()[:, None], boxes[:, 6].sin()[:, None]
+    want = torch.stack([cos * local[..., 0] - sin * local[..., 1], sin * local[..., 0] + cos * local[..., 1],
+                        local[..., 2]], dim=-1) + boxes[:, None, :3]
+    torch.testing.assert_close(c, want, atol=1e-4, rtol=1e-5)
+    # every edge of BOX_EDGES has the length of one box dimension
+    edges = torch.tensor(vd.BOX_EDGES)
+    lengths = (c[:, edges[:, 0]] - c[:, edges[:, 1]]).norm(dim=-1)  # (M, 12)
+    dims = boxes[:, None, 3:6]
+    assert ((lengths[..., None] - dims).abs().amin(dim=-1) < 1e-3).all()
 
 
 def test_box_corners_fp32_under_bf16_autocast_and_input_untouched():
@@ -108,9 +130,10 @@ def test_projected_corner_lands_on_the_hand_computed_pixel():
     l2i = pinhole_forward()
     seg, vis = vd.project_box_edges(torch.tensor([box(10, 0, 0, 2, 2, 2)]), l2i, W, H)
     assert vis.all()
-    # edge 0 joins corner 0 (11, 1, -1) to corner 1 (11, -1, -1): u = 50 - 100 y / x, v = 40 - 100 z / x
+    # edge 3 joins corner 3 (11, -1, -1) to corner 0 (11, 1, -1): u = 50 - 100 y / x, v = 40 - 100 z / x
     a, b = 100 / 11, 100 / 9
-    torch.testing.assert_close(seg[0, 0], torch.tensor([[50 - a, 40 + a], [50 + a, 40 + a]]))
+    assert vd.BOX_EDGES[3] == (3, 0)
+    torch.testing.assert_close(seg[0, 3], torch.tensor([[50 + a, 40 + a], [50 - a, 40 + a]]))
     # rear top-right corner 6 = (9, -1, 1) closes the top ring (edge (6, 7) starts there)
     torch.testing.assert_close(seg[0, 6, 0], torch.tensor([50 + b, 40 - b]))
 
@@ -121,7 +144,7 @@ def test_edges_behind_the_camera_are_not_drawn():
     assert not vis.any()
     # a box across the camera plane (x from -0.5 to 1.5): only the 4 front-face edges have both ends in front
     _, vis = vd.project_box_edges(torch.tensor([box(0.5, 0, 0, 2, 0.5, 0.5)]), l2i, W, H)
-    front_face = [i for i, (a, b) in enumerate(vd.BOX_EDGES) if {a, b} <= {0, 1, 4, 5}]
+    front_face = [i for i, (a, b) in enumerate(vd.BOX_EDGES) if {a, b} <= {0, 3, 4, 7}]
     assert vis[0].nonzero().flatten().tolist() == front_face
     # in the picture: the behind box leaves its camera panel's image untouched, the front box draws black
     imgs = torch.ones(2, 3, H, W)

@@ -26,14 +26,16 @@ import numpy as np
 import torch
 
 from unim2ae.downstream.detection.classes import DETECTION_CLASSES, NUM_CLASSES
+from unim2ae.downstream.detection.iou import box_corners_bev
 from unim2ae.geometry.projection import MIN_DEPTH, project_points
 from unim2ae.viz import _FONT, _figure, _np, _save
 
 #: corner ``i`` of :func:`box_corners_3d`, as ``(along heading, to the left, up)`` signs in the box frame:
-#: bottom face front-left, front-right, rear-right, rear-left, then the top face in the same order.
+#: the bottom face counter-clockwise from the front-left corner (front-left, rear-left, rear-right,
+#: front-right: the order of :func:`~unim2ae.downstream.detection.iou.box_corners_bev`), then the top face.
 CORNER_ORDER: tuple[tuple[int, int, int], ...] = (
-    (1, 1, -1), (1, -1, -1), (-1, -1, -1), (-1, 1, -1),
-    (1, 1, 1), (1, -1, 1), (-1, -1, 1), (-1, 1, 1),
+    (1, 1, -1), (-1, 1, -1), (-1, -1, -1), (1, -1, -1),
+    (1, 1, 1), (-1, 1, 1), (-1, -1, 1), (1, -1, 1),
 )
 #: the 12 edges as corner index pairs: bottom ring, top ring, verticals.
 BOX_EDGES: tuple[tuple[int, int], ...] = (
@@ -64,6 +66,8 @@ def _check_boxes(boxes: torch.Tensor, what: str) -> torch.Tensor:
 def box_corners_3d(boxes: torch.Tensor) -> torch.Tensor:
     """The 8 corners of each box, in :data:`CORNER_ORDER` (bottom 4, then top 4; front-left first).
 
+    The BEV corners are :func:`~unim2ae.downstream.detection.iou.box_corners_bev`'s; z adds ``-h/2, +h/2``.
+
     Args:
         boxes: ``(M, >=7)`` ``(x, y, z_centre, l, w, h, yaw, ...)``; l along the heading, yaw
             counter-clockwise from +x.
@@ -73,13 +77,9 @@ def box_corners_3d(boxes: torch.Tensor) -> torch.Tensor:
     boxes = _check_boxes(boxes, "box_corners_3d")
     with torch.autocast(device_type=boxes.device.type, enabled=False):
         b = boxes[:, :7].float()
-        signs = torch.tensor(CORNER_ORDER, dtype=torch.float32, device=b.device)  # (8, 3)
-        local = signs * (0.5 * b[:, None, 3:6])  # (M, 8, 3) box frame: (forward, left, up)
-        cos, sin = torch.cos(b[:, 6, None]), torch.sin(b[:, 6, None])  # (M, 1)
-        x = b[:, None, 0] + cos * local[..., 0] - sin * local[..., 1]
-        y = b[:, None, 1] + sin * local[..., 0] + cos * local[..., 1]
-        z = b[:, None, 2] + local[..., 2]
-        return torch.stack([x, y, z], dim=-1)
+        xy = box_corners_bev(b)  # (M, 4, 2)
+        z = b[:, 2:3] + 0.5 * b[:, 5:6] * torch.tensor([-1.0, 1.0], device=b.device)  # (M, 2) bottom, top
+        return torch.cat([xy.repeat(1, 2, 1), z.repeat_interleave(4, dim=1)[..., None]], dim=-1)
 
 
 def clip_segments(segments: torch.Tensor, width: float, height: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -182,10 +182,10 @@ def bev_detections_figure(points, gt_boxes, gt_labels, pred_boxes, pred_scores, 
 
     def outline(boxes: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         """Closed bottom rectangles ``(M, 5, 2)`` and heading ticks centre -> front middle ``(M, 2, 2)``."""
-        c = _np(box_corners_3d(boxes)[:, :4, :2])  # (M, 4, 2) front-left, front-right, rear-right, rear-left
+        c = _np(box_corners_3d(boxes)[:, :4, :2])  # (M, 4, 2) front-left, rear-left, rear-right, front-right
         ring = np.concatenate([c, c[:, :1]], axis=1)
         centre = c.mean(axis=1)
-        return ring, np.stack([centre, 0.5 * (c[:, 0] + c[:, 1])], axis=1)
+        return ring, np.stack([centre, 0.5 * (c[:, 0] + c[:, 3])], axis=1)
 
     ring, tick = outline(gt)
     ax.add_collection(LineCollection(list(ring) + list(tick), colors=GT_COLOR, linewidths=2.0, zorder=3))
