@@ -268,3 +268,31 @@ def test_bad_inputs_raise():
         TransFusionHeadConfig(hidden_channel=30, num_heads=4)
     with pytest.raises(ValueError, match="proposals"):
         TransFusionHead(TransFusionHeadConfig(num_proposals=16 * 12 * NUM_CLASSES + 1), 24, coder)
+
+
+def test_decoder_and_head_train_together():
+    from unim2ae.downstream.bev import BEVDecoder, BEVDecoderConfig
+
+    cfg = BEVDecoderConfig.tiny()
+    coder = _coder()
+    X, Y = coder.feature_size
+    model = nn.ModuleDict(
+        {"bev": BEVDecoder(cfg), "head": TransFusionHead(TransFusionHeadConfig.tiny(), cfg.out_channels_total, coder)}
+    )
+    g = torch.Generator().manual_seed(0)
+    bev = torch.randn(2, cfg.in_channels, X * cfg.out_size_factor, Y * cfg.out_size_factor, generator=g)
+    target = torch.zeros(2, NUM_CLASSES, X, Y)
+    target[:, 3, 5, 7] = 1.0
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(12):
+        out = model["head"](model["bev"](bev))
+        heat = nn.functional.binary_cross_entropy_with_logits(out.dense_heatmap, target)
+        reg = (out.center - out.query_pos.transpose(1, 2) - 0.3).abs().mean() + out.dim.abs().mean()
+        loss = heat + reg
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert all(math.isfinite(v) for v in losses)
+    assert losses[-1] < 0.5 * losses[0]
