@@ -10,6 +10,7 @@ import pytest
 import torch
 from torch import nn
 
+from unim2ae.downstream.detection.box_coder import BoxCoder
 from unim2ae.downstream.detection.classes import DETECTION_CLASSES, NUM_CLASSES
 from unim2ae.downstream.detection.head import (
     TransFusionHead,
@@ -28,30 +29,8 @@ FACTOR = 4
 CELL = 0.8
 
 
-class _FakeCoder:
-    """Stand-in with the documented BoxCoder interface and code layout
-    ``[cx, cy (cells), z, log l, log w, log h, sin, cos, vx, vy]``."""
-
-    def __init__(self, grid: VoxelGrid, out_size_factor: int, post_center_range: tuple):
-        X, Y, _ = grid.grid_size
-        self.feature_size = (X // out_size_factor, Y // out_size_factor)
-        self.cell_size = tuple(v * out_size_factor for v in grid.voxel_size[:2])
-        self.lo = grid.min_xyz
-        self.post_center_range = post_center_range
-
-    def decode(self, code: torch.Tensor) -> torch.Tensor:
-        x = code[..., 0] * self.cell_size[0] + self.lo[0]
-        y = code[..., 1] * self.cell_size[1] + self.lo[1]
-        yaw = torch.atan2(code[..., 6], code[..., 7])
-        return torch.stack([x, y, code[..., 2], *code[..., 3:6].exp().unbind(-1), yaw, code[..., 8], code[..., 9]], -1)
-
-    def in_post_center_range(self, boxes: torch.Tensor) -> torch.Tensor:
-        r = torch.tensor(self.post_center_range, dtype=boxes.dtype)
-        return ((boxes[..., :3] >= r[:3]) & (boxes[..., :3] <= r[3:])).all(-1)
-
-
-def _coder(post_center_range=(-10.0, -10.0, -10.0, 10.0, 10.0, 10.0)) -> _FakeCoder:
-    return _FakeCoder(GRID, FACTOR, post_center_range)
+def _coder(post_center_range=(-10.0, -10.0, -10.0, 10.0, 10.0, 10.0)) -> BoxCoder:
+    return BoxCoder(GRID, FACTOR, post_center_range)
 
 
 def _n_params(module: nn.Module) -> int:
@@ -172,6 +151,8 @@ def test_predict_decodes_filters_and_scores_the_own_class():
         assert det.boxes.shape == (int(keep.sum()), 9) and det.boxes.dtype == torch.float32
         assert not bool(keep[1])  # the pedestrian at ix = 0 (x = -5.8 m) is outside the post-centre range
         torch.testing.assert_close(det.boxes[:, 0], x_all[keep])
+        torch.testing.assert_close(det.boxes[:, 2], out.height[b, 0][keep])  # z centre, metres
+        torch.testing.assert_close(det.boxes[:, 3:6], out.dim[b].T[keep].exp())
         torch.testing.assert_close(det.boxes[0, 0], torch.tensor(-6.4 + 5.75 * CELL))
         torch.testing.assert_close(det.boxes[0, 1], torch.tensor(-4.8 + 7.0 * CELL))
         assert torch.equal(det.labels, out.query_labels[b][keep])
@@ -193,7 +174,7 @@ def test_paper_head_official_parameter_count():
     decoder = 2 * attn + (d * ffn + ffn + ffn * d + d) + 3 * 2 * d + 2 * posembed
     pred = sum(d * hc + 2 * hc + hc * n + n for n in (2, 1, 3, 2, 2, K))
     paper_grid = VoxelGrid((-54.0, -54.0, -5.0, 54.0, 54.0, 3.0), (0.15, 0.15, 8.0))
-    head = TransFusionHead(TransFusionHeadConfig.paper(), 384, _FakeCoder(paper_grid, 4, (-61.2,) * 3 + (61.2,) * 3))
+    head = TransFusionHead(TransFusionHeadConfig.paper(), 384, BoxCoder(paper_grid, 4, (-61.2,) * 3 + (61.2,) * 3))
     assert head.feature_size == (180, 180) and head.bev_pos.shape == (180 * 180, 2)
     assert _n_params(head.decoder) == decoder
     assert _n_params(head.prediction_heads) == pred
