@@ -15,6 +15,7 @@ COMMANDS: dict[str, str] = {
     "build-gt-database": "build_gt_database",
     "check-data": "check_data",
     "demo": "demo",
+    "evaluate": "evaluate",
     "export": "export",
     "make-demo-data": "make_demo_data",
     "pretrain": "pretrain",
