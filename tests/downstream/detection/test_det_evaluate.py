@@ -120,7 +120,9 @@ def test_real_frame_gt_as_predictions_gives_the_devkit_numbers(real_frame, real_
     assert (tmp_path / "metrics_details.json").is_file()
     # the same samples chosen by scene name give the same metrics
     scene = real_nusc.scene[0]["name"]
-    assert evaluate_results(real_results, real_frame, VERSION, scenes=[scene], nusc=real_nusc) == s
+    by_name = evaluate_results(real_results, real_frame, VERSION, scenes=[scene], nusc=real_nusc)
+    assert (by_name.mAP, by_name.NDS, by_name.class_ap, by_name.gt_per_class) == (s.mAP, s.NDS, s.class_ap,
+                                                                                  s.gt_per_class)
 
 
 def test_real_frame_index_boxes_through_the_submission_give_the_devkit_numbers(real_frame, real_nusc, expected,

@@ -116,6 +116,14 @@ def test_detections_to_submission_fields_and_range_drop(real_keyframe):
     assert len(detections_to_submission(k, det, class_range={})) == 3
 
 
+def test_detections_to_submission_is_float64_under_autocast(real_keyframe):
+    det = _det([[5.123456, 2.0, -1.0, 4.5, 1.9, 1.6, -1.0, 0.0, 0.1]], [0])
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        inside = detections_to_submission(real_keyframe, det)
+    assert inside == detections_to_submission(real_keyframe, det)
+    assert all(type(v) is float for v in inside[0]["translation"])
+
+
 def test_detections_to_submission_rejects_bad_detections(real_keyframe):
     with pytest.raises(ValueError, match="labels"):
         detections_to_submission(real_keyframe, _det([[0.0] * 9], [len(DETECTION_CLASSES)]))

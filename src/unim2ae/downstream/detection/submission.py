@@ -192,7 +192,7 @@ def detections_to_submission(
         keep = radius <= limit
         boxes, scores, labels = boxes[keep], scores[keep], labels[keep]
     translation, size, rotation, velocity = lidar_boxes_to_global(boxes, keyframe.lidar2ego, keyframe.ego2global)
-    speed = np.linalg.norm(boxes[:, 7:9], axis=1)
+    speed = np.linalg.norm(velocity, axis=1)  # the official rule reads the global (vx, vy)
     out = []
     for i, k in enumerate(labels):
         name = DETECTION_CLASSES[k]
