@@ -74,41 +74,36 @@ def _pair_intersection(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     corners_a = _corners(torch.zeros_like(cb), a[:, 3], a[:, 4], torch.zeros_like(yaw_b))  # (P, 4, 2)
     corners_b = _corners(cb, b[:, 3], b[:, 4], yaw_b)  # (P, 4, 2)
 
-    # crossings of b's 4 edge lines with a's 4 side lines x = ±l/2, y = ±w/2 (a is axis-aligned here)
-    q = corners_b  # edge j runs q_j -> q_j + e_j
-    e = corners_b.roll(-1, dims=1) - corners_b
-    side = torch.cat([hla, -hla, hwa, -hwa], dim=1)[:, :, None]  # (P, 4 sides, 1)
+    # crossings of b's 4 edge lines (q_j + t e_j) with a's side lines x = ±l/2 and y = ±w/2 (a is axis-aligned)
+    q, e = corners_b, corners_b.roll(-1, dims=1) - corners_b  # (P, 4, 2)
     qx, qy, ex, ey = q[:, None, :, 0], q[:, None, :, 1], e[:, None, :, 0], e[:, None, :, 1]  # (P, 1, 4)
-    on_x = torch.tensor([True, True, False, False], device=a.device)[None, :, None]  # sides x = const
-    q_n = torch.where(on_x, qx, qy)  # coordinate normal to the side
-    e_n = torch.where(on_x, ex, ey)
-    parallel = e_n == 0
-    t = (side - q_n) / torch.where(parallel, torch.ones_like(e_n), e_n)  # (P, 4, 4)
-    px = torch.where(on_x, side.expand(P, 4, 4), qx + t * ex)
-    py = torch.where(on_x, qy + t * ey, side.expand(P, 4, 4))
-    crossings = torch.stack([px, py], dim=-1).reshape(P, 16, 2)
+    sx, sy = torch.cat([hla, -hla], 1)[:, :, None], torch.cat([hwa, -hwa], 1)[:, :, None]  # (P, 2, 1)
+    ex_safe = torch.where(ex == 0, torch.ones_like(ex), ex)
+    ey_safe = torch.where(ey == 0, torch.ones_like(ey), ey)
+    on_x = torch.stack([sx.expand(P, 2, 4), qy + (sx - qx) / ex_safe * ey], dim=-1)  # (P, 2, 4, 2)
+    on_y = torch.stack([qx + (sy - qy) / ey_safe * ex, sy.expand(P, 2, 4)], dim=-1)
+    parallel = torch.cat([(ex == 0).expand(P, 2, 4), (ey == 0).expand(P, 2, 4)], dim=1).reshape(P, 16)
+    cand = torch.cat([corners_a, corners_b, on_x.reshape(P, 8, 2), on_y.reshape(P, 8, 2)], dim=1)  # (P, 24, 2)
 
-    cand = torch.cat([corners_a, corners_b, crossings], dim=1)  # (P, 24, 2)
     # a candidate is an intersection vertex (or a point on its boundary) iff it lies in both closed boxes
     tol = _tol(cand.dtype) * (hla + hwa + hlb + hwb + cb.norm(dim=-1, keepdim=True))  # (P, 1)
     valid = (cand[..., 0].abs() <= hla + tol) & (cand[..., 1].abs() <= hwa + tol)
-    cy, sy = torch.cos(yaw_b)[:, None], torch.sin(yaw_b)[:, None]
+    cyb, syb = torch.cos(yaw_b)[:, None], torch.sin(yaw_b)[:, None]
     rel_b = cand - cb[:, None]
-    u = rel_b[..., 0] * cy + rel_b[..., 1] * sy
-    v = -rel_b[..., 0] * sy + rel_b[..., 1] * cy
+    u = rel_b[..., 0] * cyb + rel_b[..., 1] * syb
+    v = rel_b[..., 1] * cyb - rel_b[..., 0] * syb
     valid &= (u.abs() <= hlb + tol) & (v.abs() <= hwb + tol)
-    valid[:, 8:] &= ~parallel.reshape(P, 16)
-    cand = torch.where(valid[..., None], cand, torch.zeros_like(cand))
+    valid[:, 8:] &= ~parallel
 
+    cand = cand.masked_fill(~valid[..., None], 0.0)  # drops the inf/nan of near-parallel crossings too
     count = valid.sum(dim=1, keepdim=True)  # (P, 1)
     centroid = cand.sum(dim=1, keepdim=True) / count.clamp_min(1)[..., None]  # (P, 1, 2)
     rel = cand - centroid
-    angle = torch.atan2(rel[..., 1], rel[..., 0])
-    angle = torch.where(valid, angle, torch.full_like(angle, 10.0))  # invalid ones sort last
+    angle = torch.atan2(rel[..., 1], rel[..., 0]).masked_fill(~valid, 10.0)  # invalid ones sort last
     angle, order = angle.sort(dim=1)
-    rel = rel.gather(1, order[..., None].expand(P, 24, 2))
     # invalid slots repeat the first vertex: they close the polygon and add nothing
-    rel = torch.where((angle < 10.0)[..., None], rel, rel[:, :1])
+    order = torch.where(angle < 10.0, order, order[:, :1])
+    rel = rel.gather(1, order[..., None].expand(P, 24, 2))
     area = 0.5 * _cross(rel, rel.roll(-1, dims=1)).sum(dim=1)
     return torch.where(count[:, 0] >= 3, area.clamp_min(0), torch.zeros_like(area))
 
