@@ -139,6 +139,8 @@ def test_empty_inputs_and_chunking(monkeypatch):
 
     monkeypatch.setattr(iou_mod, "_MAX_PAIRS", 3)  # many chunks of overlapping pairs
     torch.testing.assert_close(bev_intersection_area(a, a), full)
+    monkeypatch.setattr(iou_mod, "_MAX_FILTER_PAIRS", 10)  # and of prefilter rows (1 row of 7 per chunk)
+    torch.testing.assert_close(bev_intersection_area(a, a), full)
 
 
 def test_paper_sized_batch_and_bf16_autocast():

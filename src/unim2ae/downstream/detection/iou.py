@@ -4,7 +4,8 @@ Boxes are the project's ``(x, y, z, l, w, h, yaw[, vx, vy])`` with ``z`` the box
 heading. The official code uses a CUDA kernel; here the intersection of two rotated rectangles is the convex
 polygon whose vertices are taken from 24 candidates per pair — the 4 corners of each box and the 16
 edge-line crossings — keeping those inside both (closed) boxes, sorted by angle about their centroid and
-summed with the shoelace formula. Every pair is computed at once (chunked to bound memory); no loop over pairs.
+summed with the shoelace formula. Pairs whose circumscribed circles are apart are 0 without clipping; all
+other pairs are clipped at once, in chunks that bound the memory; there is no loop over pairs.
 
 Axis names: ``N`` boxes of ``a``, ``M`` boxes of ``b``.
 """
@@ -13,8 +14,10 @@ from __future__ import annotations
 
 import torch
 
-# overlapping pairs per chunk: ~2 KiB of temporaries per pair, so a chunk stays around 64 MiB
+# clipped pairs per chunk: ~2 KiB of temporaries per pair, so a chunk stays around 64 MiB
 _MAX_PAIRS = 32768
+# pairs per chunk of the circle prefilter (a few floats each)
+_MAX_FILTER_PAIRS = 1 << 22
 
 
 def _tol(dtype: torch.dtype) -> float:
@@ -128,13 +131,16 @@ def bev_intersection_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
             return area
         radius_a = 0.5 * torch.hypot(a[:, 3], a[:, 4])
         radius_b = 0.5 * torch.hypot(b[:, 3], b[:, 4])
-        # direct differences, not cdist (its matmul form loses centimetres at 50 m in fp32)
-        dist = (a[:, None, :2] - b[None, :, :2]).norm(dim=-1)
-        near = dist <= (radius_a[:, None] + radius_b[None, :]) * (1 + 1e-3)
-        ia, ib = near.nonzero(as_tuple=True)
-        for k in range(0, ia.numel(), _MAX_PAIRS):
-            i, j = ia[k : k + _MAX_PAIRS], ib[k : k + _MAX_PAIRS]
-            area[i, j] = _pair_intersection(a[i], b[j])
+        rows = max(1, _MAX_FILTER_PAIRS // b.shape[0])
+        for r in range(0, a.shape[0], rows):
+            # direct differences, not cdist (its matmul form loses centimetres at 50 m in fp32)
+            dist = (a[r : r + rows, None, :2] - b[None, :, :2]).norm(dim=-1)
+            near = dist <= (radius_a[r : r + rows, None] + radius_b[None, :]) * (1 + 1e-3)
+            ia, ib = near.nonzero(as_tuple=True)
+            ia = ia + r
+            for k in range(0, ia.numel(), _MAX_PAIRS):
+                i, j = ia[k : k + _MAX_PAIRS], ib[k : k + _MAX_PAIRS]
+                area[i, j] = _pair_intersection(a[i], b[j])
         return area
 
 
@@ -142,8 +148,8 @@ def iou_bev(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Rotated BEV IoU. ``a (N, 7|9)``, ``b (M, 7|9)`` -> ``(N, M)`` ``inter / max(area_a + area_b - inter, 1e-8)``."""
     inter = bev_intersection_area(a, b)
     with torch.autocast(device_type=inter.device.type, enabled=False):
-        area_a = (a[:, 3] * a[:, 4]).to(inter.dtype)
-        area_b = (b[:, 3] * b[:, 4]).to(inter.dtype)
+        a, b = a.to(inter.dtype), b.to(inter.dtype)
+        area_a, area_b = a[:, 3] * a[:, 4], b[:, 3] * b[:, 4]
         return inter / (area_a[:, None] + area_b[None, :] - inter).clamp_min(1e-8)
 
 
