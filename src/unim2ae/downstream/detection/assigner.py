@@ -47,11 +47,9 @@ def focal_cost(cls_logits: torch.Tensor, labels: torch.Tensor, alpha: float = 0.
 
 
 def bev_l1_cost(boxes_pred: torch.Tensor, boxes_gt: torch.Tensor, coder: BoxCoder) -> torch.Tensor:
-    """``(Q, ≥2)``, ``(G, ≥2)`` -> ``(Q, G)`` L1 distance of the centres normalised by the grid's x/y range."""
-    lo = torch.tensor(coder.grid.min_xyz[:2], dtype=torch.float32, device=boxes_pred.device)
-    extent = torch.tensor(coder.grid.max_xyz[:2], dtype=torch.float32, device=boxes_pred.device) - lo
-    a = (boxes_pred[:, :2].float() - lo) / extent
-    b = (boxes_gt[:, :2].float() - lo) / extent
+    """``(Q, ≥3)``, ``(G, ≥3)`` -> ``(Q, G)`` L1 distance of the x, y centres normalised by the grid's range."""
+    a = coder.grid.normalize(boxes_pred[:, :3])[:, :2]
+    b = coder.grid.normalize(boxes_gt[:, :3])[:, :2]
     return (a[:, None] - b[None]).abs().sum(dim=-1)
 
 
