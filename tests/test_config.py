@@ -49,3 +49,85 @@ def test_yaml_unknown_key_names_file(tmp_path):
     p.write_text("inner: {ratio: 0.5, what: 1}\n")
     with pytest.raises(ConfigError, match="bad.yaml.*what"):
         load_yaml(Outer, p)
+
+
+# ---- named presets: one list, every kind, unknown names are errors ----------------------------------
+def _preset_kinds():
+    from unim2ae.data.config import DataConfig
+    from unim2ae.data.detection.config import DetectionDataConfig
+    from unim2ae.downstream.bev import BEVDecoderConfig
+    from unim2ae.downstream.detection.head import TransFusionHeadConfig
+    from unim2ae.models.camera.config import CameraConfig
+    from unim2ae.models.fusion.config import FusionConfig
+    from unim2ae.models.lidar.config import LidarConfig
+    from unim2ae.train.config import TrainConfig
+
+    return (LidarConfig, CameraConfig, FusionConfig, DataConfig, TrainConfig, DetectionDataConfig,
+            BEVDecoderConfig, TransFusionHeadConfig)
+
+
+@pytest.mark.parametrize("cls", _preset_kinds(), ids=lambda c: c.__name__)
+def test_every_preset_kind_has_every_name_as_a_no_argument_classmethod(cls):
+    import inspect
+
+    from unim2ae.config import PRESETS, UnknownPresetError, preset_of
+
+    built = {}
+    for name in PRESETS:
+        ctor = getattr(cls, name)
+        assert inspect.ismethod(ctor) and ctor.__self__ is cls, f"{cls.__name__}.{name} is not a classmethod"
+        assert not inspect.signature(ctor).parameters, f"{cls.__name__}.{name}() takes arguments"
+        built[name] = preset_of(cls, name)
+        assert type(built[name]) is cls and built[name] == ctor()
+    assert built["paper"] != built["tiny"]
+    with pytest.raises(UnknownPresetError, match=rf"unknown {cls.__name__} preset 'huge'; known: paper, tiny"):
+        preset_of(cls, "huge")
+
+
+@pytest.mark.parametrize("kind", ["model", "data", "train", "run", "resolve"])
+def test_an_unknown_preset_name_is_an_error_for_every_kind(kind):
+    from unim2ae import presets
+    from unim2ae.config import UnknownPresetError
+    from unim2ae.train import config as train_config
+    from unim2ae.train import run_config as rc
+
+    resolve = {
+        "model": presets.preset,
+        "data": rc.data_preset,  # used to fall back to paper silently
+        "train": train_config.train_preset,
+        "run": rc.run_preset,
+        "resolve": lambda name: rc.resolve(name, rc.DataSource()),
+    }[kind]
+    for bad in ("huge", "Tiny", "", "paper "):
+        with pytest.raises(UnknownPresetError) as e:
+            resolve(bad)
+        assert f"preset {bad!r}; known: paper, tiny" in str(e.value)
+        assert isinstance(e.value, ConfigError) and isinstance(e.value, KeyError)
+
+
+def test_a_preset_is_the_same_name_in_every_section():
+    from unim2ae import presets
+    from unim2ae.config import PRESETS
+    from unim2ae.data.config import DataConfig
+    from unim2ae.models.camera.config import CameraConfig
+    from unim2ae.models.fusion.config import FusionConfig
+    from unim2ae.models.lidar.config import LidarConfig
+    from unim2ae.train import run_config as rc
+    from unim2ae.train.config import TrainConfig
+
+    assert presets.paper() == presets.preset("paper") and presets.tiny() == presets.preset("tiny")
+    for name in PRESETS:
+        run = rc.run_preset(name)
+        assert run.preset == name and run.model == presets.preset(name)
+        assert run.model.lidar == getattr(LidarConfig, name)() and run.model.camera == getattr(CameraConfig, name)()
+        assert run.model.fusion == getattr(FusionConfig, name)()
+        assert run.data == getattr(DataConfig, name)() and run.train == getattr(TrainConfig, name)()
+
+
+def test_a_run_config_naming_an_unknown_preset_is_refused_on_load():
+    from unim2ae.train import run_config as rc
+
+    text = rc.dumps(rc.run_preset("tiny"))
+    assert rc.loads(text).preset == "tiny"
+    with pytest.raises(ConfigError, match=r"where\.yaml: unknown run preset 'huge'; known: paper, tiny"):
+        rc.loads(text.replace("preset: tiny", "preset: huge"), "where.yaml")

@@ -5,6 +5,12 @@ config composes them and defines the named presets. This module only knows datac
 
     cfg = apply_overrides(cfg, ["lidar.mask_ratio=0.6", "train.lr=1e-4"])   # type-checked
     dump_yaml(cfg, path);  cfg2 = load_yaml(type(cfg), path)               # exact round trip
+
+Named presets: :data:`PRESETS` is the one list of preset names. Every config class with presets
+(model branches, data, training …) has one classmethod per name taking no arguments
+(``LidarConfig.paper()``); :func:`preset_of` resolves a name for any of them, and an unknown name is an
+:class:`UnknownPresetError` listing the known ones. Variations are overrides, not preset arguments:
+``dataclasses.replace(CameraConfig.tiny(), window_size=3)``.
 """
 
 from __future__ import annotations
@@ -22,6 +28,33 @@ T = TypeVar("T")
 
 class ConfigError(ValueError):
     """A config value, key or file is wrong; the message names it."""
+
+
+# The one list of preset names (name -> what it is for); every preset-bearing config has all of them.
+PRESETS: dict[str, str] = {
+    "paper": "the official configuration (the paper's numbers; a GPU job)",
+    "tiny": "every component present, sized for CPU tests and demos",
+}
+
+
+class UnknownPresetError(ConfigError, KeyError):
+    """A preset name that is not in :data:`PRESETS` (a ``ConfigError``; also a ``KeyError`` for lookups)."""
+
+    __str__ = ConfigError.__str__  # KeyError would quote the message
+
+
+def check_preset(name: str, kind: str = "") -> str:
+    """``name`` when it is a known preset; else :class:`UnknownPresetError` naming ``kind`` and the known names."""
+    if not isinstance(name, str) or name not in PRESETS:
+        what = f"unknown {kind} preset" if kind else "unknown preset"
+        raise UnknownPresetError(f"{what} {name!r}; known: {', '.join(PRESETS)}")
+    return name
+
+
+def preset_of(cls: type[T], name: str) -> T:
+    """The preset ``name`` of config class ``cls`` (its no-argument classmethod of that name)."""
+    check_preset(name, cls.__name__)
+    return getattr(cls, name)()
 
 
 def to_dict(cfg: Any) -> Any:

@@ -12,36 +12,36 @@ The ablations of the paper are overrides: ``modalities=lidar|camera``, ``fusion.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import dataclasses
 
+from unim2ae.config import PRESETS, check_preset, preset_of
 from unim2ae.models.camera.config import CameraConfig
 from unim2ae.models.fusion.config import FusionConfig
 from unim2ae.models.lidar.config import LidarConfig
 from unim2ae.models.unim2ae import UniM2AEConfig
 
+__all__ = ["PRESETS", "bev", "paper", "preset", "tiny"]
+
+
+def preset(name: str) -> UniM2AEConfig:
+    """The model preset ``name`` (:data:`unim2ae.config.PRESETS`): every branch's preset of that name.
+    Unknown names raise :class:`~unim2ae.config.UnknownPresetError` listing the known ones."""
+    check_preset(name, "model")
+    return UniM2AEConfig(
+        lidar=preset_of(LidarConfig, name), camera=preset_of(CameraConfig, name), fusion=preset_of(FusionConfig, name)
+    )
+
 
 def paper() -> UniM2AEConfig:
-    return UniM2AEConfig(lidar=LidarConfig.paper(), camera=CameraConfig.paper(), fusion=FusionConfig.paper())
+    return preset("paper")
 
 
 def tiny() -> UniM2AEConfig:
-    return UniM2AEConfig(lidar=LidarConfig.tiny(), camera=CameraConfig.tiny(), fusion=FusionConfig.tiny())
+    return preset("tiny")
 
 
 def bev(cfg: UniM2AEConfig) -> UniM2AEConfig:
     """The paper's BEV ablation: one z layer in the volume (and camera queries 1 layer tall)."""
-    import dataclasses
-
     sx, sy, _ = cfg.fusion.camera_grid_scale
     fusion = dataclasses.replace(cfg.fusion, volume_z=1, camera_grid_scale=(sx, sy, 1))
     return dataclasses.replace(cfg, fusion=fusion)
-
-
-PRESETS: dict[str, Callable[[], UniM2AEConfig]] = {"paper": paper, "tiny": tiny}
-
-
-def preset(name: str) -> UniM2AEConfig:
-    """The named preset; unknown names list the known ones."""
-    if name not in PRESETS:
-        raise KeyError(f"unknown model preset {name!r}; known: {sorted(PRESETS)}")
-    return PRESETS[name]()

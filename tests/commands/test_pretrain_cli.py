@@ -116,3 +116,16 @@ def test_cli_run_killed_inside_a_checkpoint_write_resumes_exactly(demo_root, tmp
     assert main(["pretrain", "--resume", str(run)]) == 0
     assert main(args(tmp_path / "straight")) == 0
     assert _losses(run) == _losses(tmp_path / "straight") and sorted(_losses(run)) == [1, 2, 3]
+
+
+def test_an_unknown_preset_is_refused_by_the_cli_and_on_resume(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:  # argparse: the choices are unim2ae.config.PRESETS
+        main(["pretrain", "--data", str(tmp_path), "--preset", "huge", "--out", str(tmp_path / "run")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "'huge'" in err and "'paper'" in err and "'tiny'" in err
+    run = tmp_path / "edited"
+    run.mkdir()
+    (run / "config.yaml").write_text(rc.dumps(rc.run_preset("tiny")).replace("preset: tiny", "preset: huge"))
+    assert main(["pretrain", "--resume", str(run)]) == 2
+    assert "unknown run preset 'huge'; known: paper, tiny" in capsys.readouterr().out

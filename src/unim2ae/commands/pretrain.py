@@ -14,11 +14,14 @@ ACCEPTS_OVERRIDES = True  # unknown `--a.b=value` arguments are config overrides
 
 
 def add_arguments(parser) -> None:
+    from unim2ae.config import PRESETS
+
     parser.add_argument("--data", help="nuScenes-format dataroot")
     parser.add_argument("--version", default=None, help="table folder (default v1.0-mini)")
     parser.add_argument("--split", default=None, help="official split (e.g. train, mini_train); default: all keyframes")
-    parser.add_argument("--preset", choices=("paper", "tiny"), default=None,
-                        help="model + data + training preset (default paper)")
+    parser.add_argument("--preset", choices=tuple(PRESETS), default=None,
+                        help="model + data + training preset (default paper): "
+                        + "; ".join(f"{k} = {v}" for k, v in PRESETS.items()))
     parser.add_argument("--out", help="run directory (config.yaml, metrics.jsonl, checkpoints/)")
     length = parser.add_mutually_exclusive_group()
     length.add_argument("--epochs", type=int, default=None, help="run length in epochs")

@@ -12,7 +12,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Literal
 
-from unim2ae.config import ConfigError
+from unim2ae.config import ConfigError, preset_of
 
 AmpMode = Literal["auto", "bf16", "fp16", "off"]
 
@@ -94,17 +94,23 @@ class TrainConfig:
         if not (0.0 <= self.warmup_ratio <= 1.0 and 0.0 <= self.min_lr_ratio <= 1.0):
             raise ConfigError("train.warmup_ratio and train.min_lr_ratio must lie in [0, 1]")
 
+    @classmethod
+    def paper(cls) -> TrainConfig:
+        """The official schedule (reference §7)."""
+        return cls()
 
-def train_preset(name: str) -> TrainConfig:
-    """``paper``: the official schedule. ``tiny``: a few-minute CPU run that visibly learns."""
-    if name == "paper":
-        return TrainConfig()
-    if name == "tiny":
-        return TrainConfig(
+    @classmethod
+    def tiny(cls) -> TrainConfig:
+        """A few-minute CPU run that visibly learns."""
+        return cls(
             epochs=30, batch_size=2, lr=1e-3, warmup_steps=10, ckpt_interval=50, keep_last=2,
             log_interval=1, num_workers=0, pin_memory=False, persistent_workers=False, device="cpu",
         )
-    raise ConfigError(f"unknown preset {name!r}; known: ['paper', 'tiny']")
+
+
+def train_preset(name: str) -> TrainConfig:
+    """The training preset ``name`` (:data:`unim2ae.config.PRESETS`); unknown names are an error."""
+    return preset_of(TrainConfig, name)
 
 
 def with_length(cfg: TrainConfig, *, epochs: int | None = None, steps: int | None = None) -> TrainConfig:

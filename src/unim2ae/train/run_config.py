@@ -14,12 +14,10 @@ from pathlib import Path
 
 import yaml
 
-from unim2ae.config import ConfigError, apply_overrides, from_dict, to_dict
+from unim2ae.config import ConfigError, apply_overrides, check_preset, from_dict, preset_of, to_dict
 from unim2ae.data.config import DataConfig
 from unim2ae.models.unim2ae import UniM2AEConfig
 from unim2ae.train.config import TrainConfig, train_preset, with_length
-
-PRESETS = ("paper", "tiny")
 
 
 @dataclass(frozen=True)
@@ -51,17 +49,20 @@ class RunConfig:
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
+    def __post_init__(self) -> None:
+        check_preset(self.preset, "run")  # a config.yaml naming an unknown preset is refused on load
+
 
 def data_preset(name: str) -> DataConfig:
-    return DataConfig.tiny() if name == "tiny" else DataConfig.paper()
+    """The data-pipeline preset ``name``; unknown names are an error (never a silent ``paper``)."""
+    return preset_of(DataConfig, name)
 
 
 def run_preset(name: str) -> RunConfig:
-    """``paper`` or ``tiny``: the model, data and training presets of that name."""
+    """The model, data and training presets of one name (:data:`unim2ae.config.PRESETS`)."""
     from unim2ae.presets import preset as model_preset
 
-    if name not in PRESETS:
-        raise ConfigError(f"unknown preset {name!r}; known: {list(PRESETS)}")
+    check_preset(name, "run")
     return RunConfig(preset=name, model=model_preset(name), data=data_preset(name), train=train_preset(name))
 
 

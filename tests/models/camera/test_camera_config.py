@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 
 from unim2ae.models.camera.config import CameraConfig
@@ -19,7 +21,7 @@ def test_paper_preset_is_the_official_swin_t_setup():
 def test_tiny_keeps_the_structure():
     cfg = CameraConfig.tiny()
     assert cfg.num_stages == 4 and cfg.stride == 32
-    assert CameraConfig.tiny(window_size=3).window_size == 3
+    assert replace(CameraConfig.tiny(), window_size=3).window_size == 3
 
 
 @pytest.mark.parametrize(
@@ -34,4 +36,4 @@ def test_tiny_keeps_the_structure():
 )
 def test_bad_configs_are_rejected(overrides, match):
     with pytest.raises(ValueError, match=match):
-        CameraConfig.tiny(**overrides)
+        replace(CameraConfig.tiny(), **overrides)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -66,7 +68,7 @@ def dense_swin(model: MaskedSwin, imgs: torch.Tensor, mask: torch.Tensor | None 
 
 
 def _model(**kw) -> MaskedSwin:
-    cfg = CameraConfig.tiny(embed_dim=8, depths=(2, 2, 2, 2), num_heads=(1, 2, 2, 4), **kw)
+    cfg = replace(CameraConfig.tiny(), embed_dim=8, depths=(2, 2, 2, 2), num_heads=(1, 2, 2, 4), **kw)
     model = MaskedSwin(cfg).double()
     with torch.no_grad():  # non-trivial biases so any mis-indexing shows
         for m in model.modules():
@@ -149,7 +151,7 @@ def test_stage_window_rule():
 
 
 def test_every_parameter_gets_a_gradient():
-    cfg = CameraConfig.tiny(depths=(2, 2, 2, 2))
+    cfg = replace(CameraConfig.tiny(), depths=(2, 2, 2, 2))
     model = CameraBranch(cfg)
     imgs = torch.randn(2, 3, 128, 192)
     out = model(imgs, generator=torch.Generator().manual_seed(0))
@@ -166,7 +168,7 @@ def test_activation_checkpointing_gives_the_same_gradients():
     model(imgs, mask).tokens.square().sum().backward()
     ref = [p.grad.clone() for p in model.parameters()]
     model.zero_grad()
-    ckpt = MaskedSwin(CameraConfig.tiny(checkpoint=True)).train()
+    ckpt = MaskedSwin(replace(CameraConfig.tiny(), checkpoint=True)).train()
     ckpt.load_state_dict(model.state_dict())
     ckpt(imgs, mask).tokens.square().sum().backward()
     for r, p in zip(ref, ckpt.parameters()):

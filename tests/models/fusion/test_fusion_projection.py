@@ -144,7 +144,7 @@ def test_rebatch_hits_brute_force():
 def test_camera_volume_uses_only_the_cameras_that_see_each_cell(augmented_sample):
     """Per sample: changing one camera's features changes exactly the queries that camera hits."""
     torch.manual_seed(0)
-    cfg = FusionConfig.tiny(camera_dropout=0.0)
+    cfg = replace(FusionConfig.tiny(), camera_dropout=0.0)
     grid = PAPER_GRID.scaled((8.0, 8.0, 2.0))  # 25 x 25 x 1 queries over the real 100 m range
     s = augmented_sample
     flipped = s.lidar2img @ torch.diag(torch.tensor([-1.0, -1.0, 1.0, 1.0]))  # a second sample, rotated 180 deg

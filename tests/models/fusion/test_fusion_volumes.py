@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -30,7 +31,7 @@ def test_fusion_grids_derive_from_the_lidar_grid():
     cfg = FusionConfig.paper()
     assert cfg.volume_grid(PAPER_GRID).grid_size == (200, 200, 2)
     assert cfg.camera_grid(PAPER_GRID).grid_size == (100, 100, 1)
-    bev = FusionConfig.paper(volume_z=1, camera_grid_scale=(2, 2, 1))
+    bev = replace(FusionConfig.paper(), volume_z=1, camera_grid_scale=(2, 2, 1))
     assert bev.volume_grid(PAPER_GRID).grid_size == (200, 200, 1)
     with pytest.raises(ValueError, match="heads"):
         FusionConfig(mmim_heads=7)
@@ -63,7 +64,7 @@ def test_lidar_to_volume_shapes_and_grad():
 
 
 def test_camera_volume_reaches_the_lidar_volume_shape():
-    cfg = FusionConfig.tiny(num_cameras=2)
+    cfg = replace(FusionConfig.tiny(), num_cameras=2)
     vol, cam = cfg.volume_grid(GRID), cfg.camera_grid(GRID)
     assert cam.grid_size == (4, 4, 1)
     m = CameraToVolume(cfg, 10, vol, cam)
@@ -95,7 +96,7 @@ def test_volume_reference_points_are_cell_centres_in_zyx():
 @pytest.mark.parametrize("mode", ["levels", "channel_concat"])
 def test_mmim_mixes_modalities(mode):
     torch.manual_seed(0)
-    cfg = FusionConfig.tiny(mmim_mode=mode)
+    cfg = replace(FusionConfig.tiny(), mmim_mode=mode)
     m = MMIM(cfg, 2)
     lidar = torch.randn(1, cfg.volume_dim, 4, 4, 2)
     camera = torch.randn(1, cfg.volume_dim, 4, 4, 2, requires_grad=True)

@@ -6,7 +6,7 @@ Image sizes are never stored here: every module reads them from its input tensor
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 
 @dataclass(frozen=True)
@@ -92,14 +92,14 @@ class CameraConfig:
 
     # ---- presets ---------------------------------------------------------------------------
     @classmethod
-    def paper(cls, **overrides) -> CameraConfig:
+    def paper(cls) -> CameraConfig:
         """The official Swin-T pre-training configuration."""
-        return replace(cls(), **overrides)
+        return cls()
 
     @classmethod
-    def tiny(cls, **overrides) -> CameraConfig:
+    def tiny(cls) -> CameraConfig:
         """Same structure (4 stages, stride 32, shifted windows, merging), CPU-test sized."""
-        base = cls(
+        return cls(
             embed_dim=16,
             depths=(1, 1, 2, 1),
             num_heads=(1, 2, 2, 4),
@@ -107,4 +107,3 @@ class CameraConfig:
             decoder_dim=64,
             decoder_heads=2,
         )
-        return replace(base, **overrides)

@@ -7,7 +7,7 @@ scaled by ``camera_grid_scale`` (official: 1 m x 1 m x 8 m pillars = the 0.5 x 0
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Literal
 
 from unim2ae.geometry.voxel_grid import VoxelGrid
@@ -89,13 +89,14 @@ class FusionConfig:
 
     # ---- presets -------------------------------------------------------------------------------
     @classmethod
-    def paper(cls, **overrides) -> FusionConfig:
-        return replace(cls(), **overrides)
+    def paper(cls) -> FusionConfig:
+        """The official configuration (reference §13)."""
+        return cls()
 
     @classmethod
-    def tiny(cls, **overrides) -> FusionConfig:
+    def tiny(cls) -> FusionConfig:
         """Every component present (6 -> 1 SCA layers, 3 -> 1 MMIM layers), CPU-test sized."""
-        base = cls(
+        return cls(
             volume_dim=24,
             norm_groups=4,
             camera_dim=16,
@@ -108,4 +109,3 @@ class FusionConfig:
             mmim_points=2,
             mmim_ffn_dim=48,
         )
-        return replace(base, **overrides)
