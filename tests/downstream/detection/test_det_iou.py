@@ -159,3 +159,16 @@ def test_bad_shapes_raise():
         iou_3d(torch.zeros(3, 8), torch.zeros(2, 9))
     with pytest.raises(ValueError, match="box_corners_bev"):
         box_corners_bev(torch.zeros(9))
+
+
+@pytest.mark.parametrize("yaw_offset", [0.0, 0.3])
+def test_snapped_boxes_with_many_coincident_edges_match_shapely(yaw_offset):
+    # centres and sizes on a 0.5 m lattice, yaws in quarter turns: shared edges and corners on edges everywhere
+    g = torch.Generator().manual_seed(11)
+    b = torch.zeros(40, 7)
+    b[:, :2] = torch.randint(-4, 5, (40, 2), generator=g) * 0.5 + 20.0
+    b[:, 3:5] = torch.randint(1, 6, (40, 2), generator=g) * 0.5
+    b[:, 5] = 1.0
+    b[:, 6] = torch.randint(-4, 5, (40,), generator=g) * (math.pi / 2) + yaw_offset
+    inter, _, _ = _shapely_iou(b, b)
+    np.testing.assert_allclose(bev_intersection_area(b, b).numpy(), inter, atol=1e-5, rtol=1e-5)
