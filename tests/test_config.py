@@ -131,3 +131,35 @@ def test_a_run_config_naming_an_unknown_preset_is_refused_on_load():
     assert rc.loads(text).preset == "tiny"
     with pytest.raises(ConfigError, match=r"where\.yaml: unknown run preset 'huge'; known: paper, tiny"):
         rc.loads(text.replace("preset: tiny", "preset: huge"), "where.yaml")
+
+
+# ---- constants stated once ----------------------------------------------------------------------------
+def test_shared_constants_come_from_one_definition():
+    from dataclasses import replace
+
+    from unim2ae.data.batch import POINT_FEATURES
+    from unim2ae.data.config import IMAGE_STRIDE, REFERENCE_IMAGE_WIDTH, DataConfig
+    from unim2ae.data.nuscenes import CAMERAS
+    from unim2ae.models.camera.config import CameraConfig
+    from unim2ae.models.fusion.config import FusionConfig
+    from unim2ae.models.lidar.config import LidarConfig
+    from unim2ae.ops.window_attention import DEFAULT_BUCKETS
+    from unim2ae.train import run_config as rc
+
+    assert LidarConfig.paper().point_features == len(POINT_FEATURES) == 5
+    assert LidarConfig.paper().buckets == DEFAULT_BUCKETS
+    assert FusionConfig.paper().num_cameras == FusionConfig.tiny().num_cameras == len(CAMERAS) == 6
+    # the data pipeline's image contract is the camera encoder's final stride, in both presets
+    assert CameraConfig.paper().stride == CameraConfig.tiny().stride == IMAGE_STRIDE == 32
+    DataConfig(image_size=(3 * IMAGE_STRIDE, 5 * IMAGE_STRIDE))
+    with pytest.raises(ValueError, match=f"multiples of {IMAGE_STRIDE}"):
+        DataConfig(image_size=(3 * IMAGE_STRIDE, 5 * IMAGE_STRIDE + IMAGE_STRIDE // 2))
+    # the presets' resize factors are for REFERENCE_IMAGE_WIDTH-px images: that width leaves them alone
+    tiny = DataConfig.tiny()
+    assert tiny.for_source_width(REFERENCE_IMAGE_WIDTH) == tiny
+    half = tiny.for_source_width(REFERENCE_IMAGE_WIDTH // 2)
+    assert half.resize_lim == pytest.approx(tuple(2 * r for r in tiny.resize_lim))
+    assert half == replace(tiny, resize_lim=half.resize_lim, test_resize=2 * tiny.test_resize)
+    src = rc.DataSource()
+    assert rc.resolve("tiny", src, source_width=REFERENCE_IMAGE_WIDTH).data == tiny
+    assert rc.resolve("tiny", src, source_width=REFERENCE_IMAGE_WIDTH // 2).data == half

@@ -8,13 +8,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+# Final stride of the camera encoder (Swin-T: 4-px patches, three 2x mergings): network images are
+# whole multiples of it. ``CameraConfig.stride`` derives the same number from the encoder's structure.
+IMAGE_STRIDE = 32
+# Width in px of the nuScenes camera images the presets' resize factors are written for (1600 x 900).
+REFERENCE_IMAGE_WIDTH = 1600
+
 
 @dataclass(frozen=True)
 class DataConfig:
     """Everything the data pipeline needs besides the voxel grid (defaults = the official config).
 
     Attributes:
-        image_size: ``(H, W)`` network input; both divisible by 32 (the camera stride).
+        image_size: ``(H, W)`` network input; both divisible by :data:`IMAGE_STRIDE` (32).
         resize_lim: per-camera training resize ``r ~ U(lo, hi)`` of the original image.
         test_resize: the deterministic resize of the test setting (crop centred horizontally).
         bot_pct_lim: fraction of the resized height cut from the bottom, ``U(lo, hi)`` (0 = keep bottom).
@@ -63,8 +69,8 @@ class DataConfig:
 
     def __post_init__(self) -> None:
         h, w = self.image_size
-        if h <= 0 or w <= 0 or h % 32 or w % 32:
-            raise ValueError(f"DataConfig.image_size {self.image_size} must be positive multiples of 32")
+        if h <= 0 or w <= 0 or h % IMAGE_STRIDE or w % IMAGE_STRIDE:
+            raise ValueError(f"DataConfig.image_size {self.image_size} must be positive multiples of {IMAGE_STRIDE}")
         for name in ("resize_lim", "rot_lim", "scale_lim", "bot_pct_lim"):
             lo, hi = getattr(self, name)
             if lo > hi:
@@ -86,10 +92,10 @@ class DataConfig:
         """Half-size images (128x352 from 1600x900: every resize factor halved), 2 sweeps; for CPU runs."""
         return cls(image_size=(128, 352), resize_lim=(0.22, 0.305), test_resize=0.24, num_sweeps=2)
 
-    def for_source_width(self, width: int, reference_width: int = 1600) -> DataConfig:
-        """The same augmentation for images stored ``width`` px wide instead of ``reference_width``:
-        every resize factor is scaled by ``reference_width / width`` (the crop keeps its size), so a
-        1600-px-wide preset works on e.g. an 800-px synthetic world."""
+    def for_source_width(self, width: int, reference_width: int = REFERENCE_IMAGE_WIDTH) -> DataConfig:
+        """The same augmentation for images stored ``width`` px wide instead of ``reference_width``
+        (:data:`REFERENCE_IMAGE_WIDTH`, 1600): every resize factor is scaled by ``reference_width / width``
+        (the crop keeps its size), so a 1600-px-wide preset works on e.g. an 800-px synthetic world."""
         f = reference_width / width
         lo, hi = self.resize_lim
         return replace(self, resize_lim=(lo * f, hi * f), test_resize=self.test_resize * f)

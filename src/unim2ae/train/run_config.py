@@ -15,7 +15,7 @@ from pathlib import Path
 import yaml
 
 from unim2ae.config import ConfigError, apply_overrides, check_preset, from_dict, preset_of, to_dict
-from unim2ae.data.config import DataConfig
+from unim2ae.data.config import REFERENCE_IMAGE_WIDTH, DataConfig
 from unim2ae.models.unim2ae import UniM2AEConfig
 from unim2ae.train.config import TrainConfig, train_preset, with_length
 
@@ -78,7 +78,7 @@ def resolve(
 ) -> RunConfig:
     """The resolved run config (see the module docstring for the order)."""
     cfg = dataclasses.replace(run_preset(preset), source=source)
-    if source_width is not None and source_width != 1600:
+    if source_width is not None and source_width != REFERENCE_IMAGE_WIDTH:
         cfg = dataclasses.replace(cfg, data=cfg.data.for_source_width(source_width))
     train = with_length(cfg.train, epochs=epochs, steps=steps)
     if batch_size is not None:

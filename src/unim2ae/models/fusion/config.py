@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from unim2ae.data.nuscenes import CAMERAS
 from unim2ae.geometry.voxel_grid import VoxelGrid
 
 
@@ -45,7 +46,7 @@ class FusionConfig:
     camera_ffn_dim: int = 512
     camera_dropout: float = 0.1
     camera_z_anchors: int = 1
-    num_cameras: int = 6
+    num_cameras: int = len(CAMERAS)  # the nuScenes rig (unim2ae.data.nuscenes.CAMERAS)
     mmim: bool = True
     mmim_mode: Literal["levels", "channel_concat"] = "levels"
     mmim_layers: int = 3

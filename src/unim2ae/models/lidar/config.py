@@ -9,7 +9,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from unim2ae.data.batch import POINT_FEATURES
 from unim2ae.geometry.voxel_grid import VoxelGrid
+from unim2ae.ops.window_attention import DEFAULT_BUCKETS
 
 
 @dataclass(frozen=True)
@@ -19,7 +21,7 @@ class LidarConfig:
     voxel_size: tuple[float, float, float] = (0.5, 0.5, 4.0)
     crop_to_range: bool = True  # drop points outside the range before voxelizing (explicit, counted)
     # DynamicVFE
-    point_features: int = 5  # x, y, z, intensity, dt
+    point_features: int = len(POINT_FEATURES)  # x, y, z, intensity, dt (unim2ae.data.batch)
     vfe_channels: tuple[int, ...] = (64, 128)
     bn_eps: float = 1e-3
     bn_momentum: float = 0.01
@@ -37,7 +39,7 @@ class LidarConfig:
     decoder_blocks: int = 6
     window_shape: tuple[int, int, int] = (16, 16, 1)
     window_shift: tuple[int, int, int] = (8, 8, 0)
-    buckets: tuple[int, ...] = (30, 60, 100, 200, 256)
+    buckets: tuple[int, ...] = DEFAULT_BUCKETS  # SST's padding levels (unim2ae.ops.window_attention)
     pos_temperature: float = 10000.0
     # heads
     num_chamfer_points: int = 10
