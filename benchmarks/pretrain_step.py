@@ -35,7 +35,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from unim2ae.data import DataConfig, NuScenesIndex, PretrainDataset, collate
 from unim2ae.losses import weighted_sum
 from unim2ae.models.lidar.losses import lidar_losses
-from unim2ae.models.unim2ae import UniM2AE
+from unim2ae.models.unim2ae import UniM2AE, Volumes
 from unim2ae.presets import preset
 
 DEFAULT_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "nuscenes-real-frame"
@@ -91,14 +91,14 @@ def step(model: UniM2AE, opt, batch, seed: int, measure) -> None:
     with measure("camera_to_volume"):
         vol_c = model.camera_to_volume(camera.grid, batch.lidar2img, batch.image_size)
     with measure("mmim"):
-        vols = model.interact({"lidar": vol_l, "camera": vol_c})
+        vols = model.interact(Volumes(lidar=vol_l, camera=vol_c))
     with measure("lidar_heads_loss"):
-        pred = model.lidar.heads(model.volume_to_lidar_tokens(vols["lidar"], lidar))
+        pred = model.lidar_heads(model.volume_to_lidar_tokens(vols.lidar, lidar))
         terms = lidar_losses(pred, lidar.targets, lidar.fake, lidar.masked)
     with measure("volume_to_image"):
-        tokens = model.volume_to_camera_tokens(vols["camera"], batch, camera)
+        tokens = model.volume_to_camera_tokens(vols.camera, batch, camera)
     with measure("camera_decoder_loss"):
-        terms["camera_pixel"] = model.camera_loss(model.camera.decoder(tokens), camera)
+        terms["camera_pixel"] = model.camera_loss(model.camera_decoder(tokens), camera)
         loss = weighted_sum(terms, model.loss_weights)
     with measure("backward"):
         opt.zero_grad(set_to_none=True)

@@ -24,7 +24,13 @@ from unim2ae.presets import preset
 
 CASES = (("tiny", "real"), ("tiny", "synthetic"), ("paper", "real"), ("paper", "synthetic"))
 # Parameter names renamed since the pins were recorded: new name prefix -> recorded name prefix.
-RENAMED: dict[str, str] = {}
+RENAMED: dict[str, str] = {
+    "lidar_decoder.": "lidar.decoder.",
+    "lidar_heads.": "lidar.heads.",
+    "camera_grid.": "camera.grid.",
+    "camera_decoder.": "camera.decoder.",
+    "camera.": "camera.encoder.",
+}
 
 
 def recorded_name(name: str) -> str:

@@ -110,15 +110,15 @@ def _official_counts() -> dict[str, int]:
     return {
         "lidar.vfe": (11 * 64 + 2 * 64) + (128 * 128 + 2 * 128),  # §2.2: Linear (no bias) + BN, twice
         "lidar.encoder": 16 * sst_layer,  # §2.4: 8 blocks x 2 post-norm layers, 128-d, FFN 256
-        "lidar.decoder": 12 * sst_layer + 128,  # §2.5: 6 blocks x 2 layers + the mask token
-        "camera.encoder": 28_288_354 - (768 * 1000 + 1000),  # the standard Swin-T, without its ImageNet head
-        "camera.grid": 768,  # the camera mask token
-        "camera.decoder": (768 * 512 + 512) + vit_block + 1024 + (512 * 3072 + 3072),  # §3.2 (fixed pos. embed)
+        "lidar_decoder": 12 * sst_layer + 128,  # §2.5: 6 blocks x 2 layers + the mask token
+        "camera": 28_288_354 - (768 * 1000 + 1000),  # the standard Swin-T, without its ImageNet head
+        "camera_grid": 768,  # the camera mask token
+        "camera_decoder": (768 * 512 + 512) + vit_block + 1024 + (512 * 3072 + 3072),  # §3.2 (fixed pos. embed)
         "lidar_to_volume": deblock_lidar,
         "camera_to_volume": vt,
         "mmim": mmim,
         "volume_to_image": 192 * 768 + 768,
-        "lidar.heads": (1 + 1 + 30) * (192 + 1),  # occ 192->1, npts 192->1, chamfer 192->30 (1x1 convs)
+        "lidar_heads": (1 + 1 + 30) * (192 + 1),  # occ 192->1, npts 192->1, chamfer 192->30 (1x1 convs)
     }
 
 

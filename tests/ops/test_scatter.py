@@ -5,12 +5,14 @@ from __future__ import annotations
 import pytest
 import torch
 
+from unim2ae import debug
 from unim2ae.ops.scatter import (
     gather_from_volume,
     scatter_max,
     scatter_max_reference,
     scatter_mean,
     scatter_mean_reference,
+    scatter_mean_to_volume,
     scatter_to_volume,
 )
 
@@ -41,7 +43,7 @@ def test_gradcheck_float64():
 
 
 def test_bad_index():
-    with pytest.raises(ValueError):
+    with debug.checks(), pytest.raises(ValueError):
         scatter_max(torch.zeros(3, 2), torch.tensor([0, 1, 5]), 3)
 
 
@@ -59,7 +61,7 @@ def test_volume_round_trip_and_layout():
     torch.testing.assert_close(gather_from_volume(vol, coords), feats)
     gather_from_volume(vol, coords).sum().backward()
     assert torch.equal(feats.grad, torch.ones(17, 3))
-    with pytest.raises(ValueError):
+    with debug.checks(), pytest.raises(ValueError, match="outside"):  # a host sync: debug checks only
         scatter_to_volume(feats, coords + torch.tensor([0, 0, 0, X]), (X, Y, Z), 3)
 
 
@@ -80,3 +82,14 @@ def test_volume_moves_gradcheck_float64():
     vol = torch.randn(2, 2, X, Y, Z, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda f: scatter_to_volume(f, coords, (X, Y, Z), 2), (feats,))
     assert torch.autograd.gradcheck(lambda v: gather_from_volume(v, coords), (vol,))
+
+
+def test_scatter_means_accumulate_in_fp32_under_bf16():
+    # 4096 rows of 1 + 2^-9 land in one group: a bf16 running sum stalls at 256 + ..., an fp32 one does not
+    vals = torch.full((4096, 2), 1 + 2**-7, dtype=torch.bfloat16)
+    index = torch.zeros(4096, dtype=torch.long)
+    out = scatter_mean(vals, index, 1)
+    assert out.dtype == torch.bfloat16 and out[0, 0] == vals[0, 0]
+    coords = torch.zeros(4096, 4, dtype=torch.long)
+    vol = scatter_mean_to_volume(vals, coords, (2, 2, 1), 1)
+    assert vol.dtype == torch.bfloat16 and vol[0, 0, 0, 0, 0] == vals[0, 0] and vol[0, 0, 1, 1, 0] == 0

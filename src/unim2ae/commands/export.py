@@ -14,7 +14,7 @@ HELP = "export the transferable parts (VFE + SST encoder, Swin-T, MMIM, volume t
 TRANSFER_PARTS: dict[str, str] = {
     "lidar_vfe": "lidar.vfe",
     "lidar_sst_encoder": "lidar.encoder",
-    "camera_swin": "camera.encoder",
+    "camera_swin": "camera",
     "lidar_to_volume": "lidar_to_volume",
     "camera_to_volume": "camera_to_volume",
     "mmim": "mmim",

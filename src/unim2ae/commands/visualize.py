@@ -50,7 +50,7 @@ def lidar_reconstruction(dec, pred, grid, sample: int = 0) -> dict:
     """Masked voxels' true and predicted points (metres) and the occupancy BEV of one sample.
 
     Args:
-        dec: :class:`~unim2ae.models.lidar.branch.LidarDecoderOutput`; pred: the LiDAR predictions;
+        dec: :class:`~unim2ae.models.unim2ae.LidarDecoderOutput`; pred: the LiDAR predictions;
         grid: the LiDAR :class:`~unim2ae.geometry.VoxelGrid`; sample: batch index.
     Returns:
         ``gt_xyz (Q, 3)``, ``pred_xyz (R, 3)``, ``occupancy (X, Y)`` (NaN where no masked/fake voxel).
@@ -58,11 +58,10 @@ def lidar_reconstruction(dec, pred, grid, sample: int = 0) -> dict:
     import torch
 
     in_sample = dec.coords_bzyx[:, 0] == sample
-    half = torch.tensor(grid.voxel_size, dtype=torch.float32, device=dec.feats.device) / 2
     rows = (dec.masked & in_sample).nonzero()[:, 0]
-    centres = grid.voxel_centers(dec.coords_bzyx[rows])[:, None, :]  # (Vm, 1, 3)
-    gt = (centres + dec.targets.points[rows] * half)[~dec.targets.padding[rows]]
-    predicted = (centres + pred.points[rows].float() * half).reshape(-1, 3)
+    coords = dec.coords_bzyx[rows]
+    gt = grid.offsets_to_xyz(dec.targets.points[rows], coords)[~dec.targets.padding[rows]]
+    predicted = grid.offsets_to_xyz(pred.points[rows], coords).reshape(-1, 3)
     hidden = (~dec.visible & in_sample).nonzero()[:, 0]
     gx, gy, _ = grid.grid_size
     occ = torch.full((gx * gy,), float("nan"))

@@ -9,15 +9,20 @@ from __future__ import annotations
 
 import torch
 
+from unim2ae.geometry.precision import fp32
+
 MIN_DEPTH = 1e-5
 
 
+@fp32
 def project_points(xyz: torch.Tensor, lidar2img: torch.Tensor, min_depth: float = MIN_DEPTH):
     """Project points into one or more cameras.
 
     Args:
         xyz: ``(..., P, 3)`` points in the LiDAR frame.
         lidar2img: ``(..., 4, 4)``; leading dims broadcast against ``xyz``'s.
+    Runs in fp32 even under autocast.
+
     Returns:
         uv ``(..., P, 2)`` pixels (fp32; meaningless where depth <= min_depth),
         depth ``(..., P)``, front ``(..., P)`` bool = depth > min_depth.

@@ -116,6 +116,28 @@ class VoxelGrid:
         xyz_idx = coords_bzyx[:, [3, 2, 1]].float()
         return (xyz_idx + 0.5) * vs + lo
 
+    def cells_of_voxels(self, coords_bzyx: torch.Tensor, voxel_grid: VoxelGrid) -> torch.Tensor:
+        """The cell of this grid holding the centre of each voxel of ``voxel_grid`` (same range, e.g. the fusion
+        volume vs the LiDAR voxels). ``(V, 4)`` (b, z, y, x) -> ``(V, 4)`` int64; identity when the grids agree."""
+        if voxel_grid == self:
+            return coords_bzyx.long()
+        return self.coords_bzyx(voxel_grid.voxel_centers(coords_bzyx), coords_bzyx[:, 0])
+
+    def voxel_offsets(self, xyz: torch.Tensor, coords_bzyx: torch.Tensor) -> torch.Tensor:
+        """Points relative to their voxel's centre in half-voxel units (``[-1, 1]`` inside the voxel).
+        ``xyz (..., 3)`` metric, ``coords_bzyx (..., 4)`` -> ``(..., 3)`` fp32."""
+        half = torch.tensor(self.voxel_size, dtype=torch.float32, device=xyz.device) / 2
+        return (xyz.float() - self.voxel_centers(coords_bzyx.reshape(-1, 4)).view(*coords_bzyx.shape[:-1], 3)) / half
+
+    def offsets_to_xyz(self, offsets: torch.Tensor, coords_bzyx: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`voxel_offsets`. ``offsets (V, K, 3)`` (or ``(V, 3)``), ``coords_bzyx (V, 4)`` ->
+        metric points of the same shape, fp32."""
+        half = torch.tensor(self.voxel_size, dtype=torch.float32, device=offsets.device) / 2
+        centres = self.voxel_centers(coords_bzyx)
+        if offsets.dim() == 3:
+            centres = centres[:, None, :]
+        return centres + offsets.float() * half
+
     def dense_centers(self, device: torch.device | str | None = None) -> torch.Tensor:
         """Metric centres of every cell, ``[X, Y, Z, 3]`` fp32 (x, y, z), indexed like a dense volume."""
         X, Y, Z = self.grid_size

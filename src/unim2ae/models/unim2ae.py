@@ -20,19 +20,23 @@ from torch import nn
 from unim2ae.config import to_dict
 from unim2ae.data.batch import Batch
 from unim2ae.losses import weighted_sum
-from unim2ae.models.camera.branch import CameraBranch
 from unim2ae.models.camera.config import CameraConfig
+from unim2ae.models.camera.decoder import PixelDecoder
 from unim2ae.models.camera.losses import camera_reconstruction_loss
-from unim2ae.models.camera.swin import CameraEncoding
+from unim2ae.models.camera.masking import MaskTokenGrid, random_grid_mask
+from unim2ae.models.camera.swin import CameraEncoding, MaskedSwin
 from unim2ae.models.fusion.camera_volume import CameraToVolume
 from unim2ae.models.fusion.config import FusionConfig
 from unim2ae.models.fusion.lidar_volume import LidarToVolume
 from unim2ae.models.fusion.mmim import MMIM
 from unim2ae.models.fusion.to_tokens import VolumeToImage, volume_to_voxels
-from unim2ae.models.lidar.branch import LidarBranch, LidarDecoderOutput
 from unim2ae.models.lidar.config import LidarConfig
+from unim2ae.models.lidar.encoder import LidarEncoder, LidarTokens
 from unim2ae.models.lidar.heads import LidarHeads, LidarPredictions
 from unim2ae.models.lidar.losses import LIDAR_LOSS_NAMES, lidar_losses
+from unim2ae.models.lidar.sst import SSTDecoder
+from unim2ae.models.lidar.targets import VoxelTargets, voxel_targets
+from unim2ae.ops.scatter import scatter_to_volume
 
 CAMERA_LOSS_NAMES: tuple[str, ...] = ("camera_pixel",)
 
@@ -73,6 +77,63 @@ class UniM2AEConfig:
 
 
 @dataclass(frozen=True)
+class LidarDecoderOutput:
+    """The SST decoder over all decoder voxels (real voxels in input order, then fakes), with targets.
+
+    Attributes:
+        feats: ``(N, C)`` SST decoder tokens.
+        coords_bzyx: ``(N, 4)`` int64 decoder voxels.
+        visible / masked / fake: ``(N,)`` bool partition.
+        targets: ground truth aligned with the ``N`` voxels (fakes: count 0, all padding).
+        encoder: the encoder tokens (at the visible voxels) and the voxels they come from.
+    """
+
+    feats: torch.Tensor
+    coords_bzyx: torch.Tensor
+    visible: torch.Tensor
+    masked: torch.Tensor
+    fake: torch.Tensor
+    targets: VoxelTargets
+    encoder: LidarTokens
+
+    @property
+    def batch_size(self) -> int:
+        return self.encoder.batch_size
+
+    def volume(self, grid_xyz: tuple[int, int, int]) -> torch.Tensor:
+        """Decoder tokens in a dense ``[B, C, X, Y, Z]`` volume (zeros where there is no voxel)."""
+        return scatter_to_volume(self.feats, self.coords_bzyx, grid_xyz, self.batch_size)
+
+
+@dataclass(frozen=True)
+class CameraState:
+    """The masked camera encoder's output on the full grid."""
+
+    encoding: CameraEncoding
+    grid: torch.Tensor  # (B*Ncam, C_enc, h, w): visible tokens + mask tokens
+    images: torch.Tensor  # (B*Ncam, 3, H, W)
+
+
+@dataclass(frozen=True)
+class Volumes:
+    """The unified volumes ``[B, C_vol, X, Y, Z]`` of each modality (None where the model has none).
+
+    MMIM takes them as levels in the order LiDAR, camera (official)."""
+
+    lidar: torch.Tensor | None = None
+    camera: torch.Tensor | None = None
+
+    def levels(self) -> list[torch.Tensor]:
+        return [v for v in (self.lidar, self.camera) if v is not None]
+
+    def with_levels(self, levels: list[torch.Tensor]) -> Volumes:
+        """The same modalities holding ``levels`` (in :meth:`levels` order)."""
+        it = iter(levels)
+        return Volumes(lidar=next(it) if self.lidar is not None else None,
+                       camera=next(it) if self.camera is not None else None)
+
+
+@dataclass(frozen=True)
 class PretrainOutput:
     """Attributes:
     loss: scalar fp32, the weighted sum of ``terms``.
@@ -91,14 +152,10 @@ class PretrainOutput:
     camera_pred: torch.Tensor | None = None
 
 
-@dataclass(frozen=True)
-class CameraState:
-    encoding: CameraEncoding
-    grid: torch.Tensor  # (B*Ncam, C_enc, h, w): visible tokens + mask tokens
-    images: torch.Tensor  # (B*Ncam, 3, H, W)
-
-
 class UniM2AE(nn.Module):
+    """Encoders (``lidar``: VFE + SST encoder, ``camera``: masked Swin-T) reusable downstream; the
+    pre-training decoders, heads and volume transforms around them, each built once."""
+
     def __init__(self, cfg: UniM2AEConfig):
         super().__init__()
         self.cfg = cfg
@@ -106,15 +163,18 @@ class UniM2AE(nn.Module):
         lidar_grid = cfg.lidar.grid
         self.volume_grid = f.volume_grid(lidar_grid)
         if cfg.use_lidar:
-            self.lidar = LidarBranch(cfg.lidar)
-            # the heads read the fused volume (official ReconstructionHead in_channels = 192)
-            self.lidar.heads = LidarHeads(f.volume_dim, cfg.lidar.num_chamfer_points, cfg.lidar.occupancy_prior)
+            self.lidar = LidarEncoder(cfg.lidar)
+            self.lidar_decoder = SSTDecoder(cfg.lidar)
             self.lidar_to_volume = LidarToVolume(cfg.lidar.d_model, f.volume_dim, f.norm_groups, lidar_grid,
                                                  self.volume_grid)
+            # the heads read the fused volume (official ReconstructionHead in_channels = 192)
+            self.lidar_heads = LidarHeads(f.volume_dim, cfg.lidar.num_chamfer_points, cfg.lidar.occupancy_prior)
         if cfg.use_camera:
-            self.camera = CameraBranch(cfg.camera)
+            self.camera = MaskedSwin(cfg.camera)
+            self.camera_grid = MaskTokenGrid(cfg.camera.out_dim, cfg.camera.mask_token_std)
             self.camera_to_volume = CameraToVolume(f, cfg.camera.out_dim, self.volume_grid, f.camera_grid(lidar_grid))
             self.volume_to_image = VolumeToImage(f.volume_dim, cfg.camera.out_dim, self.volume_grid)
+            self.camera_decoder = PixelDecoder(cfg.camera)
         self.mmim = MMIM(f, int(cfg.use_lidar) + int(cfg.use_camera)) if f.mmim else None
         self.loss_weights = {k: v for k, v in to_dict(cfg.loss_weights).items() if k in cfg.loss_names}
 
@@ -123,15 +183,14 @@ class UniM2AE(nn.Module):
         """``batch`` from :func:`unim2ae.data.batch.collate`; ``generator`` seeds every mask."""
         lidar = self.encode_lidar(batch, generator) if self.cfg.use_lidar else None
         camera = self.encode_camera(batch, generator) if self.cfg.use_camera else None
-        volumes = self.to_volume(batch, lidar, camera)
-        volumes = self.interact(volumes)
+        volumes = self.interact(self.to_volume(batch, lidar, camera))
         terms: dict[str, torch.Tensor] = {}
         lidar_pred = camera_pred = None
         if lidar is not None:
-            lidar_pred = self.lidar.heads(self.volume_to_lidar_tokens(volumes["lidar"], lidar))
+            lidar_pred = self.lidar_heads(self.volume_to_lidar_tokens(volumes.lidar, lidar))
             terms |= lidar_losses(lidar_pred, lidar.targets, lidar.fake, lidar.masked)
         if camera is not None:
-            camera_pred = self.camera.decoder(self.volume_to_camera_tokens(volumes["camera"], batch, camera))
+            camera_pred = self.camera_decoder(self.volume_to_camera_tokens(volumes.camera, batch, camera))
             terms["camera_pixel"] = self.camera_loss(camera_pred, camera)
         return PretrainOutput(
             loss=weighted_sum(terms, self.loss_weights),
@@ -144,31 +203,49 @@ class UniM2AE(nn.Module):
 
     # ---- steps -------------------------------------------------------------------------------
     def encode_lidar(self, batch: Batch, generator=None) -> LidarDecoderOutput:
-        """Voxelize -> mask (+ fake voxels) -> SST encoder (visible) -> SST decoder (all, mask tokens)."""
-        return self.lidar.encode_decode(batch.points, batch.batch_idx, batch.batch_size, generator)
+        """Voxelize -> targets -> mask (+ fake voxels) -> SST encoder (visible) -> SST decoder (all, mask tokens).
+
+        ``generator`` draws the ground-truth point subsets, then the mask and the fake voxels."""
+        c = self.cfg.lidar
+        voxels = self.lidar.voxelize(batch.points, batch.batch_idx, batch.batch_size)
+        real_targets = voxel_targets(voxels.points[:, :3], voxels.voxelization, self.lidar.grid,
+                                     c.max_points_per_voxel, generator)
+        masking = self.lidar.random_mask(voxels, generator)
+        tokens = self.lidar(voxels, masking)
+        targets = VoxelTargets.cat(
+            [real_targets, VoxelTargets.empty(masking.num_fake, c.max_points_per_voxel, batch.points.device)]
+        )
+        return LidarDecoderOutput(
+            feats=self.lidar_decoder(tokens.feats, masking),
+            coords_bzyx=masking.coords_bzyx,
+            visible=masking.visible,
+            masked=masking.masked,
+            fake=masking.fake,
+            targets=targets,
+            encoder=tokens,
+        )
 
     def encode_camera(self, batch: Batch, generator=None) -> CameraState:
         """Mask the stride-32 grid -> masked Swin over visible patches -> full grid with mask tokens."""
         images = batch.images.flatten(0, 1)
-        mask = self.camera.random_mask(images, generator)
-        enc = self.camera.encoder(images, mask)
-        return CameraState(enc, self.camera.grid(enc.tokens, enc.mask, enc.grid_hw), images)
+        c = self.cfg.camera
+        mask = random_grid_mask(images.shape[0], self.camera.grid_hw(tuple(images.shape[2:])), c.mask_ratio,
+                                shared=c.shared_mask, generator=generator, device=images.device)
+        enc = self.camera(images, mask)
+        return CameraState(enc, self.camera_grid(enc.tokens, enc.mask, enc.grid_hw), images)
 
-    def to_volume(self, batch: Batch, lidar: LidarDecoderOutput | None, camera: CameraState | None):
+    def to_volume(self, batch: Batch, lidar: LidarDecoderOutput | None, camera: CameraState | None) -> Volumes:
         """Both modalities into the unified volume ``[B, C_vol, X, Y, Z]``."""
-        volumes = {}
-        if lidar is not None:
-            volumes["lidar"] = self.lidar_to_volume(lidar.feats, lidar.coords_bzyx, batch.batch_size)
-        if camera is not None:
-            volumes["camera"] = self.camera_to_volume(camera.grid, batch.lidar2img, batch.image_size)
-        return volumes
+        return Volumes(
+            lidar=self.lidar_to_volume(lidar.feats, lidar.coords_bzyx, batch.batch_size) if lidar is not None else None,
+            camera=self.camera_to_volume(camera.grid, batch.lidar2img, batch.image_size) if camera is not None else None,
+        )
 
-    def interact(self, volumes: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def interact(self, volumes: Volumes) -> Volumes:
         """MMIM over the modality volumes (levels in the order LiDAR, camera as official)."""
         if self.mmim is None:
             return volumes
-        names = list(volumes)
-        return dict(zip(names, self.mmim([volumes[n] for n in names])))
+        return volumes.with_levels(self.mmim(volumes.levels()))
 
     def volume_to_lidar_tokens(self, volume: torch.Tensor, lidar: LidarDecoderOutput) -> torch.Tensor:
         return volume_to_voxels(volume, lidar.coords_bzyx, self.cfg.lidar.grid, self.volume_grid)
@@ -183,11 +260,12 @@ class UniM2AE(nn.Module):
 
     # ---- introspection -----------------------------------------------------------------------
     def parameter_counts(self) -> dict[str, int]:
-        """Parameters per component (the top two levels of the module tree)."""
+        """Parameters per component: each top-level module, the LiDAR encoder split into ``lidar.vfe`` and
+        ``lidar.encoder``."""
         counts: dict[str, int] = {}
         for name, p in self.named_parameters():
             parts = name.split(".")
-            key = ".".join(parts[:2]) if parts[0] in ("lidar", "camera") else parts[0]
+            key = ".".join(parts[:2]) if parts[0] == "lidar" else parts[0]
             counts[key] = counts.get(key, 0) + p.numel()
         return counts
 

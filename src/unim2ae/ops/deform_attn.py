@@ -29,11 +29,15 @@ Two implementations, same signature, selected by ``impl`` in :func:`deform_attn`
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 from typing import Literal
 
 import torch
 import torch.nn.functional as F
+
+from unim2ae import debug
+from unim2ae.geometry.precision import full_precision
 
 Impl = Literal["auto", "reference", "gather"]
 # Working-set budget of one query chunk. The forward needs only corner indices and weights per query
@@ -42,21 +46,38 @@ Impl = Literal["auto", "reference", "gather"]
 DEFAULT_CHUNK_BYTES = 32 * 2**20
 
 
-def _check(value, spatial_shapes, level_start, sampling_locations, attention_weights) -> None:
+Shapes = tuple[tuple[int, ...], ...]
+
+
+def static_shapes(spatial_shapes) -> Shapes:
+    """The level sizes as a Python tuple: shapes are static, so nothing reads a device tensor back.
+
+    Accepts a tuple/list of per-level sizes or a CPU tensor ``(Lv, d)``; a tensor on an accelerator is
+    refused (reading it would synchronise the device on every call)."""
+    if isinstance(spatial_shapes, torch.Tensor):
+        if spatial_shapes.device.type != "cpu":
+            raise ValueError("deform_attn: pass spatial_shapes as a tuple or a CPU tensor (static shapes), "
+                             f"not a {spatial_shapes.device.type} tensor")
+        spatial_shapes = spatial_shapes.tolist()
+    return tuple(tuple(int(n) for n in shape) for shape in spatial_shapes)
+
+
+def _check(value, shapes: Shapes, level_start, sampling_locations, attention_weights) -> None:
     if value.dim() != 4:
         raise ValueError(f"deform_attn: value must be (B, S, H, Dh), got {tuple(value.shape)}")
     B, S, H, _ = value.shape
-    if spatial_shapes.dim() != 2 or spatial_shapes.shape[1] not in (2, 3):
-        raise ValueError(f"deform_attn: spatial_shapes must be (Lv, 2|3), got {tuple(spatial_shapes.shape)}")
-    Lv, d = spatial_shapes.shape
+    if not shapes or len({len(s) for s in shapes}) != 1 or len(shapes[0]) not in (2, 3):
+        raise ValueError(f"deform_attn: spatial_shapes must be (Lv, 2|3), got {shapes}")
+    Lv, d = len(shapes), len(shapes[0])
     if level_start.shape != (Lv,):
         raise ValueError(f"deform_attn: level_start must be ({Lv},), got {tuple(level_start.shape)}")
-    sizes = spatial_shapes.prod(1)
-    if int(sizes.sum()) != S:
-        raise ValueError(f"deform_attn: levels hold {int(sizes.sum())} keys but value has S={S}")
-    starts = torch.cat([sizes.new_zeros(1), sizes.cumsum(0)[:-1]])
-    if not torch.equal(starts.cpu(), level_start.cpu().long()):
-        raise ValueError(f"deform_attn: level_start {level_start.tolist()} != cumulative sizes {starts.tolist()}")
+    sizes = [math.prod(s) for s in shapes]
+    if sum(sizes) != S:
+        raise ValueError(f"deform_attn: levels hold {sum(sizes)} keys but value has S={S}")
+    if level_start.device.type == "cpu" or debug.enabled():
+        starts = [sum(sizes[:i]) for i in range(Lv)]
+        if level_start.tolist() != starts:
+            raise ValueError(f"deform_attn: level_start {level_start.tolist()} != cumulative sizes {starts}")
     if sampling_locations.dim() != 6 or sampling_locations.shape[0] != B or sampling_locations.shape[2:4] != (H, Lv):
         raise ValueError(
             f"deform_attn: sampling_locations must be (B={B}, Q, H={H}, Lv={Lv}, K, {d}), "
@@ -89,13 +110,17 @@ def deform_attn_reference(
     Returns:
         ``(B, Q, H * Dh)``.
     """
-    _check(value, spatial_shapes, level_start, sampling_locations, attention_weights)
+    shapes = static_shapes(spatial_shapes)
+    _check(value, shapes, level_start, sampling_locations, attention_weights)
     B, S, H, Dh = value.shape
     _, Q, _, Lv, K, d = sampling_locations.shape
-    grids = 2.0 * sampling_locations - 1.0  # grid_sample wants [-1, 1]
+    dtype = torch.promote_types(value.dtype, sampling_locations.dtype)
+    value, attention_weights = value.to(dtype), attention_weights.to(dtype)
+    grids = 2.0 * sampling_locations.to(dtype) - 1.0  # grid_sample wants [-1, 1]
     sampled = []
-    for lvl, shape in enumerate(spatial_shapes.tolist()):
-        start, n = int(level_start[lvl]), int(torch.tensor(shape).prod())
+    start = 0
+    for lvl, shape in enumerate(shapes):
+        n = math.prod(shape)
         # (B, n, H, Dh) -> (B*H, Dh, *shape)
         v = value[:, start : start + n].permute(0, 2, 3, 1).reshape(B * H, Dh, *shape)
         g = grids[:, :, :, lvl].transpose(1, 2).reshape(B * H, Q, K, d)  # (B*H, Q, K, d)
@@ -103,6 +128,7 @@ def deform_attn_reference(
             g = g.unsqueeze(3)  # (B*H, Q, K, 1, 3)
         s = F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False)
         sampled.append(s.reshape(B * H, Dh, Q, K))
+        start += n
     stacked = torch.stack(sampled, dim=3)  # (B*H, Dh, Q, Lv, K)
     w = attention_weights.transpose(1, 2).reshape(B * H, 1, Q, Lv, K)
     out = (stacked * w).sum(dim=(3, 4))  # (B*H, Dh, Q)
@@ -136,13 +162,15 @@ class _Corners:
         return len(self.corner_bits)
 
 
-def _corner_terms(loc: torch.Tensor, shapes: torch.Tensor, starts: torch.Tensor, head_base: torch.Tensor) -> _Corners:
+def _corner_terms(loc: torch.Tensor, shapes: torch.Tensor, starts: torch.Tensor, head_base: torch.Tensor,
+                  single: tuple[bool, ...]) -> _Corners:
     """Corner indices and weights: per axis ``i0 = floor(p)``, ``i0 + 1`` (``p = t * size - 0.5``), weights
     ``1 - f``, ``f``; out-of-range corners get weight 0 and a clamped (harmless) index.
 
     Args:
         loc: ``(n, H, Lv, K, d)`` normalised locations, ``(x, y[, z])``.
         shapes: ``(Lv, d)`` sizes slowest-first; starts ``(Lv,)``; head_base ``(n, H)`` = ``(b*H + h) * S``.
+        single: per axis ``(x, y[, z])``, whether it has one cell in every level (static, from the shapes).
     """
     n, H, Lv, K, d = loc.shape
     R, M = n * H, Lv * K
@@ -162,7 +190,7 @@ def _corner_terms(loc: torch.Tensor, shapes: torch.Tensor, starts: torch.Tensor,
         v1 = ((i0 >= -1) & (i0 < size - 1)).to(loc.dtype)
         w0, w1 = ((1.0 - frac) * v0).reshape(R, M), (frac * v1).reshape(R, M)
         d0, d1 = (-size_f * v0).reshape(R, M), (size_f * v1).reshape(R, M)
-        if bool((sizes[a] == 1).all()):
+        if single[a]:
             # one cell along this axis: at most one of the two corners is inside, and it is cell 0
             axis_w.append([w0 + w1])
             axis_dw.append([d0 + d1])
@@ -206,9 +234,15 @@ def _location_grad(corners: _Corners, g: torch.Tensor) -> torch.Tensor:
     return torch.stack(out, -1)
 
 
-def _num_corners(spatial_shapes: torch.Tensor) -> int:
+def _single_cell_axes(shapes: Shapes) -> tuple[bool, ...]:
+    """Per axis, fastest first ``(x, y[, z])``: True where every level has one cell along it."""
+    d = len(shapes[0])
+    return tuple(all(s[d - 1 - a] == 1 for s in shapes) for a in range(d))
+
+
+def _num_corners(shapes: Shapes) -> int:
     """Corners per sample: 2 per axis, 1 for an axis of size 1 in every level."""
-    return 2 ** int((spatial_shapes > 1).any(0).sum())
+    return 2 ** sum(not one for one in _single_cell_axes(shapes))
 
 
 def _chunks(B: int, Q: int, per_query_bytes: int, chunk_bytes: int):
@@ -235,10 +269,10 @@ def _corner_dots(idx: torch.Tensor, flat_v: torch.Tensor, go: torch.Tensor) -> t
 
 class _GatherDeformAttn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, value, spatial_shapes, level_start, loc, attn, chunk_bytes):
+    def forward(ctx, value, spatial_shapes, level_start, loc, attn, chunk_bytes, shapes):
         B, S, H, Dh = value.shape
         _, Q, _, Lv, K, d = loc.shape
-        C, M = _num_corners(spatial_shapes), Lv * K
+        C, M, single = _num_corners(shapes), Lv * K, _single_cell_axes(shapes)
         flat_v = value.permute(0, 2, 1, 3).reshape(B * H * S, Dh)  # head-major rows
         out = value.new_empty(B, Q, H, Dh)
         heads = torch.arange(H, device=value.device)
@@ -246,12 +280,12 @@ class _GatherDeformAttn(torch.autograd.Function):
         for b, q0, q1 in _chunks(B, Q, H * C * M * (8 + value.element_size()), chunk_bytes):
             n = q1 - q0
             base = ((b * H + heads) * S).expand(n, H)
-            cs = _corner_terms(loc[b, q0:q1], spatial_shapes, level_start, base)
+            cs = _corner_terms(loc[b, q0:q1], spatial_shapes, level_start, base, single)
             wt = (cs.w.view(n * H, C, M) * attn[b, q0:q1].reshape(n * H, 1, M)).view(n * H, C * M)
             # fused gather + weighted sum, no (n*H, C*M, Dh) intermediate
             out[b, q0:q1] = F.embedding_bag(cs.idx, flat_v, per_sample_weights=wt, mode="sum").view(n, H, Dh)
         ctx.save_for_backward(value, spatial_shapes, level_start, loc, attn)
-        ctx.chunk_bytes = chunk_bytes
+        ctx.chunk_bytes, ctx.shapes = chunk_bytes, shapes
         return out.reshape(B, Q, H * Dh)
 
     @staticmethod
@@ -260,8 +294,8 @@ class _GatherDeformAttn(torch.autograd.Function):
         value, spatial_shapes, level_start, loc, attn = ctx.saved_tensors
         B, S, H, Dh = value.shape
         _, Q, _, Lv, K, d = loc.shape
-        C, M = _num_corners(spatial_shapes), Lv * K
-        need_v, _, _, need_loc, need_attn, _ = ctx.needs_input_grad
+        C, M, single = _num_corners(ctx.shapes), Lv * K, _single_cell_axes(ctx.shapes)
+        need_v, _, _, need_loc, need_attn, _, _ = ctx.needs_input_grad
         flat_v = value.permute(0, 2, 1, 3).reshape(B * H * S, Dh)
         grad_out = grad_out.reshape(B, Q, H, Dh)
         grad_flat = torch.zeros_like(flat_v) if need_v else None
@@ -272,7 +306,7 @@ class _GatherDeformAttn(torch.autograd.Function):
         for b, q0, q1 in _chunks(B, Q, H * C * M * Dh * value.element_size(), ctx.chunk_bytes):
             n, R = q1 - q0, (q1 - q0) * H
             base = ((b * H + heads) * S).expand(n, H)
-            cs = _corner_terms(loc[b, q0:q1], spatial_shapes, level_start, base)
+            cs = _corner_terms(loc[b, q0:q1], spatial_shapes, level_start, base, single)
             a = attn[b, q0:q1].reshape(R, 1, M)
             go = grad_out[b, q0:q1].reshape(R, Dh)
             if need_v:
@@ -286,7 +320,7 @@ class _GatherDeformAttn(torch.autograd.Function):
                     g = _location_grad(cs, gdot) * a.view(R, M, 1)  # (R, M, d)
                     grad_loc[b, q0:q1] = g.view(n, H, Lv, K, d)
         grad_value = grad_flat.view(B, H, S, Dh).permute(0, 2, 1, 3) if need_v else None
-        return grad_value, None, None, grad_loc, grad_attn, None
+        return grad_value, None, None, grad_loc, grad_attn, None, None
 
 
 def deform_attn_gather(
@@ -298,15 +332,17 @@ def deform_attn_gather(
     chunk_bytes: int = DEFAULT_CHUNK_BYTES,
 ) -> torch.Tensor:
     """Fast path, same signature and result as :func:`deform_attn_reference` (see module doc)."""
-    _check(value, spatial_shapes, level_start, sampling_locations, attention_weights)
+    shapes = static_shapes(spatial_shapes)
+    _check(value, shapes, level_start, sampling_locations, attention_weights)
     dtype = torch.promote_types(value.dtype, sampling_locations.dtype)
     return _GatherDeformAttn.apply(
         value.to(dtype).contiguous(),
-        spatial_shapes.long().to(value.device),
+        torch.tensor(shapes, dtype=torch.long).to(value.device),  # host -> device copy, no sync
         level_start.long().to(value.device),
         sampling_locations.to(dtype).contiguous(),
         attention_weights.to(dtype).contiguous(),
         int(chunk_bytes),
+        shapes,
     )
 
 
@@ -320,18 +356,29 @@ def deform_attn(
 ) -> torch.Tensor:
     """Multi-level deformable attention sampling; ``impl`` picks the implementation (the one place).
 
-    ``"auto"`` = ``"gather"``: same speed as ``grid_sample`` on one CPU thread and a third of its
-    memory at the MMIM size (``benchmarks/deform_attn.py``; docs/fusion.md has the numbers).
-    Shapes as in :func:`deform_attn_reference`; returns ``(B, Q, H * Dh)``.
+    ``"auto"`` decides by device (:func:`auto_impl`): ``"gather"`` on the CPU, where
+    ``benchmarks/deform_attn.py`` shows it as fast as ``grid_sample`` with a third of its memory at the MMIM
+    size (docs/fusion.md); the ``grid_sample`` reference elsewhere until a GPU benchmark shows otherwise.
+    The sampling runs in fp32 whatever autocast says (locations and interpolation weights: in bf16 a
+    200-cell axis steps a whole cell); the result has the promoted dtype of ``value`` and the locations.
+    Shapes as in :func:`deform_attn_reference` (``spatial_shapes`` a tuple or a CPU tensor); returns
+    ``(B, Q, H * Dh)``.
     """
-    if impl == "reference":
-        return deform_attn_reference(value, spatial_shapes, level_start, sampling_locations, attention_weights)
-    if impl in ("auto", "gather"):
-        return deform_attn_gather(value, spatial_shapes, level_start, sampling_locations, attention_weights)
-    raise ValueError(f"deform_attn: unknown impl {impl!r}; use 'auto', 'reference' or 'gather'")
+    if impl == "auto":
+        impl = auto_impl(value.device)
+    if impl not in ("reference", "gather"):
+        raise ValueError(f"deform_attn: unknown impl {impl!r}; use 'auto', 'reference' or 'gather'")
+    fn = deform_attn_reference if impl == "reference" else deform_attn_gather
+    with full_precision():
+        return fn(value, spatial_shapes, level_start, sampling_locations, attention_weights)
 
 
-def level_starts(spatial_shapes: torch.Tensor) -> torch.Tensor:
-    """``(Lv, d)`` sizes -> ``(Lv,)`` offsets of each level in the flattened key axis."""
-    sizes = spatial_shapes.long().prod(1)
-    return torch.cat([sizes.new_zeros(1), sizes.cumsum(0)[:-1]])
+def auto_impl(device: torch.device) -> str:
+    """The implementation ``impl="auto"`` picks on ``device``: measured ahead on the CPU only."""
+    return "gather" if device.type == "cpu" else "reference"
+
+
+def level_starts(spatial_shapes) -> torch.Tensor:
+    """``(Lv, d)`` sizes (tuple or CPU tensor) -> ``(Lv,)`` int64 CPU offsets of each level in the key axis."""
+    sizes = [math.prod(s) for s in static_shapes(spatial_shapes)]
+    return torch.tensor([sum(sizes[:i]) for i in range(len(sizes))], dtype=torch.long)

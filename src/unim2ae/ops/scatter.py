@@ -8,11 +8,18 @@ from __future__ import annotations
 
 import torch
 
+from unim2ae import debug
+
+
+def accumulation_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The dtype sums are accumulated in: at least fp32 (fp64 stays fp64)."""
+    return torch.promote_types(dtype, torch.float32)
+
 
 def _check(values: torch.Tensor, index: torch.Tensor, num_groups: int) -> None:
     if values.dim() != 2 or index.shape != values.shape[:1]:
         raise ValueError(f"scatter: values must be (P, C) and index (P,), got {values.shape}, {index.shape}")
-    if index.numel() and (int(index.min()) < 0 or int(index.max()) >= num_groups):
+    if debug.enabled() and index.numel() and (int(index.min()) < 0 or int(index.max()) >= num_groups):
         raise ValueError(f"scatter: index outside [0, {num_groups})")
 
 
@@ -29,12 +36,16 @@ def scatter_max(values: torch.Tensor, index: torch.Tensor, num_groups: int) -> t
 
 
 def scatter_mean(values: torch.Tensor, index: torch.Tensor, num_groups: int) -> torch.Tensor:
-    """Mean of the rows of each group. ``values (P, C)``, ``index (P,)`` -> ``(V, C)``; empty groups are 0."""
+    """Mean of the rows of each group. ``values (P, C)``, ``index (P,)`` -> ``(V, C)``; empty groups are 0.
+
+    Sums in fp32 whatever the input precision (bf16 sums of many rows lose the small ones), returns
+    ``values.dtype``."""
     _check(values, index, num_groups)
     idx = index.long()
-    total = values.new_zeros(num_groups, values.shape[1]).index_add(0, idx, values)
-    count = torch.bincount(idx, minlength=num_groups).clamp(min=1).to(values.dtype)
-    return total / count[:, None]
+    acc = accumulation_dtype(values.dtype)
+    total = values.new_zeros(num_groups, values.shape[1], dtype=acc).index_add(0, idx, values.to(acc))
+    count = torch.bincount(idx, minlength=num_groups).clamp(min=1).to(acc)
+    return (total / count[:, None]).to(values.dtype)
 
 
 # ---- references (one group at a time) --------------------------------------------------------------
@@ -56,15 +67,26 @@ def scatter_mean_reference(values: torch.Tensor, index: torch.Tensor, num_groups
     return torch.stack(rows) if rows else values.new_zeros(0, values.shape[1])
 
 
-# ---- sparse voxels <-> dense volume -----------------------------------------------------------------
-def _flat_xyz(coords_bzyx: torch.Tensor, grid_xyz: tuple[int, int, int]) -> torch.Tensor:
+# ---- sparse voxels <-> dense volume (the one place for x-major volume index math) -----------------
+def flat_xyz_index(coords_bzyx: torch.Tensor, grid_xyz: tuple[int, int, int]) -> torch.Tensor:
+    """Row of each cell in the ``[B, X, Y, Z]`` flattening of a volume (x-major, z fastest), i.e. the row of
+    ``volume.permute(0, 2, 3, 4, 1).reshape(-1, C)``. ``coords_bzyx (V, 4)`` -> ``(V,)`` int64."""
     X, Y, Z = grid_xyz
     b, z, y, x = coords_bzyx.long().unbind(-1)
-    if coords_bzyx.numel():
-        ok = (x >= 0) & (x < X) & (y >= 0) & (y < Y) & (z >= 0) & (z < Z) & (b >= 0)
-        if not bool(ok.all()):
-            raise ValueError(f"scatter_to_volume: voxel coordinates outside the grid {grid_xyz}")
     return ((b * X + x) * Y + y) * Z + z
+
+
+def check_cells(coords_bzyx: torch.Tensor, grid_xyz: tuple[int, int, int], batch_size: int | None, where: str) -> None:
+    """Raise if a cell lies outside ``batch_size x grid_xyz`` (a host sync: only under :mod:`unim2ae.debug`)."""
+    if not debug.enabled() or not coords_bzyx.numel():
+        return
+    X, Y, Z = grid_xyz
+    b, z, y, x = coords_bzyx.long().unbind(-1)
+    ok = (x >= 0) & (x < X) & (y >= 0) & (y < Y) & (z >= 0) & (z < Z) & (b >= 0)
+    if batch_size is not None:
+        ok &= b < batch_size
+    if not bool(ok.all()):
+        raise ValueError(f"{where}: voxel coordinates outside batch {batch_size} x grid {grid_xyz}")
 
 
 def scatter_to_volume(
@@ -79,17 +101,33 @@ def scatter_to_volume(
     Returns:
         ``[B, C, X, Y, Z]``, zeros where there is no voxel.
     """
+    check_cells(coords_bzyx, grid_xyz, batch_size, "scatter_to_volume")
     X, Y, Z = grid_xyz
     C = feats.shape[1]
-    flat = _flat_xyz(coords_bzyx, grid_xyz)
-    if flat.numel() and int(coords_bzyx[:, 0].max()) >= batch_size:
-        raise ValueError(f"scatter_to_volume: batch index >= batch_size {batch_size}")
+    flat = flat_xyz_index(coords_bzyx, grid_xyz)
     canvas = feats.new_zeros(batch_size * X * Y * Z, C).index_copy(0, flat, feats)
     return canvas.view(batch_size, X, Y, Z, C).permute(0, 4, 1, 2, 3)
+
+
+def scatter_mean_to_volume(
+    feats: torch.Tensor, coords_bzyx: torch.Tensor, grid_xyz: tuple[int, int, int], batch_size: int
+) -> torch.Tensor:
+    """Average the rows landing in each cell. ``feats (V, C)``, cells may repeat -> ``[B, C, X, Y, Z]``
+    (zeros elsewhere). Accumulates in fp32 whatever the input precision and returns ``feats.dtype``."""
+    check_cells(coords_bzyx, grid_xyz, batch_size, "scatter_mean_to_volume")
+    X, Y, Z = grid_xyz
+    flat = flat_xyz_index(coords_bzyx, grid_xyz)
+    n_cells = batch_size * X * Y * Z
+    acc = accumulation_dtype(feats.dtype)
+    total = feats.new_zeros(n_cells, feats.shape[1], dtype=acc).index_add(0, flat, feats.to(acc))
+    count = torch.bincount(flat, minlength=n_cells).clamp(min=1).to(acc)
+    mean = (total / count[:, None]).to(feats.dtype)
+    return mean.view(batch_size, X, Y, Z, -1).permute(0, 4, 1, 2, 3)
 
 
 def gather_from_volume(volume: torch.Tensor, coords_bzyx: torch.Tensor) -> torch.Tensor:
     """Read a dense volume at voxel cells. ``volume [B, C, X, Y, Z]``, ``coords_bzyx (V, 4)`` -> ``(V, C)``."""
     B, C, X, Y, Z = volume.shape
-    flat = _flat_xyz(coords_bzyx, (X, Y, Z))
+    check_cells(coords_bzyx, (X, Y, Z), B, "gather_from_volume")
+    flat = flat_xyz_index(coords_bzyx, (X, Y, Z))
     return volume.permute(0, 2, 3, 4, 1).reshape(B * X * Y * Z, C).index_select(0, flat)

@@ -8,7 +8,6 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from unim2ae.models.camera.branch import CameraBranch
 from unim2ae.models.camera.config import CameraConfig
 from unim2ae.models.camera.masking import random_grid_mask, upsample_mask
 from unim2ae.models.camera.swin import MaskedSwin, merge_children, stage_window
@@ -152,10 +151,10 @@ def test_stage_window_rule():
 
 def test_every_parameter_gets_a_gradient():
     cfg = replace(CameraConfig.tiny(), depths=(2, 2, 2, 2))
-    model = CameraBranch(cfg)
+    model = MaskedSwin(cfg)
     imgs = torch.randn(2, 3, 128, 192)
-    out = model(imgs, generator=torch.Generator().manual_seed(0))
-    out.loss.backward()
+    mask = random_grid_mask(2, model.grid_hw((128, 192)), cfg.mask_ratio, generator=torch.Generator().manual_seed(0))
+    model(imgs, mask).tokens.square().sum().backward()
     for name, p in model.named_parameters():
         assert p.grad is not None and p.grad.abs().sum() > 0, name
 

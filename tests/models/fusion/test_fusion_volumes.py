@@ -12,10 +12,10 @@ from unim2ae.geometry.voxel_grid import VoxelGrid
 from unim2ae.models.fusion.camera_volume import CameraToVolume
 from unim2ae.models.fusion.config import FusionConfig
 from unim2ae.models.fusion.deformable import msda_offset_bias
-from unim2ae.models.fusion.lidar_volume import LidarToVolume, scatter_mean_volume, volume_cells
+from unim2ae.models.fusion.lidar_volume import LidarToVolume
 from unim2ae.models.fusion.mmim import MMIM, volume_reference_points
 from unim2ae.models.fusion.to_tokens import volume_to_voxels
-from unim2ae.ops.scatter import scatter_to_volume
+from unim2ae.ops.scatter import scatter_mean_to_volume, scatter_to_volume
 
 GRID = VoxelGrid((-4.0, -4.0, -2.0, 4.0, 4.0, 2.0), (1.0, 1.0, 2.0))  # 8 x 8 x 2
 PAPER_GRID = VoxelGrid((-50.0, -50.0, -5.0, 50.0, 50.0, 3.0), (0.5, 0.5, 4.0))
@@ -41,12 +41,12 @@ def test_lidar_scatter_is_exact_on_the_same_grid_and_averages_otherwise():
     torch.manual_seed(0)
     coords = _unique_coords(40, 2, GRID)
     feats = torch.randn(40, 3)
-    canvas = scatter_mean_volume(feats, volume_cells(coords, GRID, GRID), GRID.grid_size, 2)
+    canvas = scatter_mean_to_volume(feats, GRID.cells_of_voxels(coords, GRID), GRID.grid_size, 2)
     torch.testing.assert_close(canvas, scatter_to_volume(feats, coords, GRID.grid_size, 2))
     torch.testing.assert_close(volume_to_voxels(canvas, coords, GRID, GRID), feats)
     # one z layer (BEV): each column averages its voxels
     bev = VoxelGrid(GRID.point_cloud_range, (1.0, 1.0, 4.0))
-    flat = scatter_mean_volume(feats, volume_cells(coords, GRID, bev), bev.grid_size, 2)
+    flat = scatter_mean_to_volume(feats, bev.cells_of_voxels(coords, GRID), bev.grid_size, 2)
     b, z, y, x = coords.unbind(1)
     for i in range(8):
         same = (b == b[i]) & (y == y[i]) & (x == x[i])

@@ -1,6 +1,6 @@
-"""Camera branch: masked Swin-T over visible tokens, full grid with mask tokens, pixel decoder, norm-pix loss."""
+"""Camera parts: the encoder (Swin-T over all tokens, or the visible ones given a mask), and the pre-training
+mask-token grid, pixel decoder and norm-pix loss that ``UniM2AE`` composes around it."""
 
-from unim2ae.models.camera.branch import CameraBranch, CameraBranchOutput
 from unim2ae.models.camera.config import CameraConfig
 from unim2ae.models.camera.decoder import PixelDecoder
 from unim2ae.models.camera.masking import MaskTokenGrid, random_grid_mask, tokens_to_grid
@@ -8,8 +8,6 @@ from unim2ae.models.camera.swin import CameraEncoding, MaskedSwin
 from unim2ae.models.camera.weights import LoadReport, load_swin_weights
 
 __all__ = [
-    "CameraBranch",
-    "CameraBranchOutput",
     "CameraConfig",
     "CameraEncoding",
     "LoadReport",

@@ -24,6 +24,7 @@ from unim2ae.geometry.voxel_grid import VoxelGrid
 from unim2ae.models.fusion.config import FusionConfig
 from unim2ae.models.fusion.deformable import DeformableAttention
 from unim2ae.models.fusion.to_tokens import feature_stride
+from unim2ae.ops.scatter import accumulation_dtype
 
 
 # ---- geometry ----------------------------------------------------------------------------------
@@ -97,12 +98,15 @@ class SpatialCrossAttention(nn.Module):
         q_rows = query[b_of_row[:, None], index]  # (R, M, D)
         A = hits.uv_norm.shape[3]
         ref = torch.gather(hits.uv_norm.reshape(R, Q, A * 2), 1, index[..., None].expand(R, M, A * 2))
-        shapes = torch.tensor([map_hw], device=query.device)
+        shapes = (tuple(map_hw),)  # static: a tuple, never a device tensor
         out = self.attn(q_rows, keys.reshape(R, -1, D), ref.view(R, M, A, 2), shapes)  # (R, M, D)
         out = out * valid[..., None]
-        total = query.new_zeros(B * Q, D).index_add(0, (b_of_row[:, None] * Q + index).reshape(-1), out.reshape(-1, D))
-        count = hits.hit.sum(1).reshape(B * Q, 1).clamp(min=1).to(query.dtype)
-        return query + self.dropout((total / count).view(B, Q, D))
+        # accumulate in fp32 (under autocast ``out`` is bf16/fp16 while the queries are fp32), cast once
+        acc = accumulation_dtype(out.dtype)
+        rows = (b_of_row[:, None] * Q + index).reshape(-1)
+        total = torch.zeros(B * Q, D, dtype=acc, device=out.device).index_add(0, rows, out.reshape(-1, D).to(acc))
+        count = hits.hit.sum(1).reshape(B * Q, 1).clamp(min=1).to(acc)
+        return query + self.dropout((total / count).to(out.dtype).view(B, Q, D))
 
 
 class VolumeLayer(nn.Module):

@@ -15,7 +15,8 @@ import math
 import torch
 from torch import nn
 
-from unim2ae.ops.deform_attn import deform_attn, level_starts
+from unim2ae.geometry.precision import full_precision
+from unim2ae.ops.deform_attn import deform_attn, level_starts, static_shapes
 
 
 def msda_offset_bias(heads: int, levels: int, points: int, ndim: int) -> torch.Tensor:
@@ -67,18 +68,22 @@ class DeformableAttention(nn.Module):
         value: ``(B, S, C)`` keys of all levels, flattened in ``spatial_shapes`` order.
         reference: ``(B, Q, A, d)`` normalised reference points shared by all levels; the ``K`` points
             of a head are split evenly over the ``A`` anchors (BEVFormer's z-anchors).
-        spatial_shapes: ``(Lv, d)`` int64, slowest axis first.
+        spatial_shapes: ``(Lv, d)`` level sizes, slowest axis first: a tuple (static) or a CPU tensor.
         """
         B, Q, _ = query.shape
         H, Lv, K, d = self.heads, self.levels, self.points, self.ndim
         A = reference.shape[2]
         if K % A:
             raise ValueError(f"DeformableAttention: {K} points do not split over {A} reference anchors")
+        shapes = static_shapes(spatial_shapes)
         v = self.value_proj(value).view(B, value.shape[1], H, self.dim // H)
         off = self.sampling_offsets(query).view(B, Q, H, Lv, K // A, A, d)
-        attn = self.attention_weights(query).view(B, Q, H, Lv * K).softmax(-1).view(B, Q, H, Lv, K)
-        size = spatial_shapes.flip(1).to(query.dtype)  # (Lv, d), fastest axis first like the coordinates
-        loc = reference.view(B, Q, 1, 1, 1, A, d) + off / size.view(1, 1, 1, Lv, 1, 1, d)
-        loc = loc.reshape(B, Q, H, Lv, K, d)
-        out = deform_attn(v, spatial_shapes, level_starts(spatial_shapes), loc, attn, impl=self.impl)
-        return self.output_proj(out)
+        logits = self.attention_weights(query).view(B, Q, H, Lv * K)
+        with full_precision():  # locations and weights in fp32 whatever autocast says (geometry)
+            attn = logits.float().softmax(-1).view(B, Q, H, Lv, K)
+            # (Lv, d) sizes, fastest axis first like the coordinates; offsets are in cells of each level
+            size = torch.tensor([s[::-1] for s in shapes], dtype=torch.float32).to(query.device)
+            loc = reference.float().view(B, Q, 1, 1, 1, A, d) + off.float() / size.view(1, 1, 1, Lv, 1, 1, d)
+            loc = loc.reshape(B, Q, H, Lv, K, d)
+        out = deform_attn(v, shapes, level_starts(shapes), loc, attn, impl=self.impl)
+        return self.output_proj(out.to(v.dtype))

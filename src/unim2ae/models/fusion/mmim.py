@@ -94,7 +94,7 @@ class MMIM(nn.Module):
         pos = torch.cat([pe + self.level_encoding.weight[lvl] for lvl in range(self.levels)], 1).to(x.dtype)
         ref = volume_reference_points(grid, x.device).repeat(self.levels, 1)
         ref = ref[None, :, None, :].expand(B, -1, 1, 3)
-        shapes = torch.tensor([grid] * self.levels, device=x.device)
+        shapes = (tuple(grid),) * self.levels  # static: a tuple, never a device tensor
         for layer in self.layers:
             x = layer(x, pos, ref, shapes)
         if self.cfg.mmim_mode == "channel_concat":

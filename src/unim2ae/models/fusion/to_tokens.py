@@ -18,16 +18,14 @@ from torch import nn
 
 from unim2ae.geometry.projection import in_image, project_points
 from unim2ae.geometry.voxel_grid import VoxelGrid
-from unim2ae.models.fusion.lidar_volume import flat_xyz_index, volume_cells
+from unim2ae.ops.scatter import accumulation_dtype, gather_from_volume
 
 
 def volume_to_voxels(
     volume: torch.Tensor, coords_bzyx: torch.Tensor, voxel_grid: VoxelGrid, volume_grid: VoxelGrid
 ) -> torch.Tensor:
     """``volume [B, C, X, Y, Z]`` at the decoder voxels ``coords_bzyx (N, 4)`` -> ``(N, C)``."""
-    B, C, X, Y, Z = volume.shape
-    cells = volume_cells(coords_bzyx, voxel_grid, volume_grid)
-    return volume.permute(0, 2, 3, 4, 1).reshape(B * X * Y * Z, C)[flat_xyz_index(cells, (X, Y, Z))]
+    return gather_from_volume(volume, volume_grid.cells_of_voxels(coords_bzyx, voxel_grid))
 
 
 def cell_of_pixel(uv: torch.Tensor, stride: int, grid_hw: tuple[int, int]) -> torch.Tensor:
@@ -71,9 +69,10 @@ def volume_to_image(
     target = (b * Ncam + cam) * (h * w) + cell_of_pixel(uv[b, cam, cell], stride, grid_hw)
     feats = volume.flatten(2).transpose(1, 2)[b, cell]  # (hits, C)
     n = B * Ncam * h * w
-    total = feats.new_zeros(n, C).index_add(0, target, feats)
+    acc = accumulation_dtype(feats.dtype)  # sums in fp32 under autocast, cast once
+    total = torch.zeros(n, C, dtype=acc, device=feats.device).index_add(0, target, feats.to(acc))
     count = torch.bincount(target, minlength=n)
-    mean = total / count.clamp(min=1).to(feats.dtype)[:, None]
+    mean = (total / count.clamp(min=1).to(acc)[:, None]).to(feats.dtype)
     return mean.view(B * Ncam, h, w, C).permute(0, 3, 1, 2), count.view(B * Ncam, h, w)
 
 

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from unim2ae.geometry.precision import full_precision
+
 
 @dataclass(frozen=True)
 class LidarPredictions:
@@ -43,10 +45,15 @@ class LidarHeads(nn.Module):
         nn.init.constant_(self.occupancy.bias, math.log(occupancy_prior / (1 - occupancy_prior)))
 
     def forward(self, feats: torch.Tensor) -> LidarPredictions:
-        """``feats (N, C)`` -> predictions for all ``N`` voxels."""
+        """``feats (N, C)`` -> fp32 predictions for all ``N`` voxels.
+
+        Runs in fp32 whatever autocast says: the count head regresses values up to ~10^3 (bf16 steps of 4 there,
+        an error floor of about +-2 points) and the offsets feed the Chamfer distance."""
         N = feats.shape[0]
-        return LidarPredictions(
-            occupancy_logit=self.occupancy(feats)[:, 0],
-            num_points=self.num_points(feats)[:, 0],
-            points=torch.tanh(self.points(feats).view(N, self.num_chamfer_points, 3)),
-        )
+        with full_precision():
+            feats = feats.float()
+            return LidarPredictions(
+                occupancy_logit=self.occupancy(feats)[:, 0],
+                num_points=self.num_points(feats)[:, 0],
+                points=torch.tanh(self.points(feats).view(N, self.num_chamfer_points, 3)),
+            )

@@ -61,8 +61,7 @@ def voxel_targets(
     """Args: xyz ``(P, 3)`` the voxelized points; vox from :func:`voxelize`; max_points ``M``."""
     device = xyz.device
     P, V = xyz.shape[0], vox.num_voxels
-    half = torch.tensor(grid.voxel_size, dtype=torch.float32, device=device) / 2
-    offsets = (xyz.float() - grid.voxel_centers(vox.point_coords_bzyx)) / half  # (P, 3)
+    offsets = grid.voxel_offsets(xyz, vox.point_coords_bzyx)  # (P, 3) in half-voxel units
     # random order inside each voxel: sort by (voxel, random key), then slot = rank in the voxel
     order = torch.argsort(_random_keys(P, generator, device))
     order = order[torch.argsort(vox.point2voxel[order], stable=True)]

@@ -1,0 +1,106 @@
+"""The LiDAR encoder, reusable by pre-training and fine-tuning: points -> voxels -> DynamicVFE ->
+(optional) masking with fake voxels -> SST encoder over the kept voxels.
+
+Pre-training (``models/unim2ae.py``) masks and then runs the SST decoder, heads and losses it owns;
+a detector calls :meth:`LidarEncoder.encode` (no masking) and scatters the tokens to a BEV map.
+
+Axis names: ``P`` points, ``V`` real voxels, ``V_u`` voxels given to the encoder, ``C`` channels, ``B`` batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from unim2ae.models.lidar.config import LidarConfig
+from unim2ae.models.lidar.masking import VoxelMasking, build_masking
+from unim2ae.models.lidar.sst import SSTEncoder
+from unim2ae.models.lidar.vfe import DynamicVFE
+from unim2ae.ops.voxelize import Voxelization, crop_to_grid, voxelize
+
+
+@dataclass(frozen=True)
+class LidarVoxels:
+    """Points inside the grid and their voxels.
+
+    Attributes:
+        points: ``(P, F)`` fp32 points inside the grid range (when ``crop_to_range``).
+        batch_idx: ``(P,)`` int64.
+        voxelization: the real voxels and the point -> voxel map.
+        batch_size: ``B``; num_points_cropped: points dropped by the range crop.
+    """
+
+    points: torch.Tensor
+    batch_idx: torch.Tensor
+    voxelization: Voxelization
+    batch_size: int
+    num_points_cropped: int = 0
+
+    @property
+    def coords_bzyx(self) -> torch.Tensor:
+        return self.voxelization.voxel_coords_bzyx
+
+
+@dataclass(frozen=True)
+class LidarTokens:
+    """SST encoder output.
+
+    Attributes:
+        feats: ``(V_u, C)`` encoder tokens, one per kept voxel (all real voxels when unmasked).
+        coords_bzyx: ``(V_u, 4)`` int64 their voxels.
+        voxels: the points and real voxels they come from.
+        masking: the masking applied (None: every real voxel was encoded). When masked, the rows of
+            ``feats`` are the decoder rows ``masking.visible_index``.
+    """
+
+    feats: torch.Tensor
+    coords_bzyx: torch.Tensor
+    voxels: LidarVoxels
+    masking: VoxelMasking | None = None
+
+    @property
+    def batch_size(self) -> int:
+        return self.voxels.batch_size
+
+
+class LidarEncoder(nn.Module):
+    """``voxelize -> vfe -> [mask] -> encoder``; parameters ``vfe.*`` and ``encoder.*`` (the SST encoder)."""
+
+    def __init__(self, cfg: LidarConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.grid = cfg.grid
+        self.vfe = DynamicVFE(self.grid, cfg.point_features, cfg.vfe_channels, cfg.bn_eps, cfg.bn_momentum)
+        self.encoder = SSTEncoder(cfg)
+
+    def voxelize(self, points: torch.Tensor, batch_idx: torch.Tensor, batch_size: int) -> LidarVoxels:
+        """``points (P, point_features)`` fp32, ``batch_idx (P,)`` int64 -> :class:`LidarVoxels`."""
+        n_before = points.shape[0]
+        if self.cfg.crop_to_range:
+            points, batch_idx = crop_to_grid(points, batch_idx, self.grid)
+        if points.shape[0] == 0:
+            raise ValueError(f"LidarEncoder: no points inside the grid range {self.grid.point_cloud_range}")
+        vox = voxelize(points, batch_idx, self.grid)
+        return LidarVoxels(points, batch_idx, vox, batch_size, n_before - points.shape[0])
+
+    def random_mask(self, voxels: LidarVoxels, generator: torch.Generator | None = None) -> VoxelMasking:
+        """Mask ``mask_ratio`` of the real voxels and add ``fake_ratio`` fake voxels from empty cells."""
+        cfg = self.cfg
+        return build_masking(voxels.coords_bzyx, self.grid, voxels.batch_size, cfg.mask_ratio, cfg.fake_ratio,
+                             cfg.mask_mode, generator)
+
+    def forward(self, voxels: LidarVoxels, masking: VoxelMasking | None = None) -> LidarTokens:
+        """VFE over every point, then the SST encoder over the visible voxels (all of them without ``masking``)."""
+        voxel_feats, _ = self.vfe(voxels.points, voxels.voxelization)
+        if masking is None:
+            coords = voxels.coords_bzyx
+        else:
+            vis = masking.visible_index
+            voxel_feats, coords = voxel_feats.index_select(0, vis), masking.coords_bzyx[vis]
+        return LidarTokens(self.encoder(voxel_feats, coords), coords, voxels, masking)
+
+    def encode(self, points: torch.Tensor, batch_idx: torch.Tensor, batch_size: int) -> LidarTokens:
+        """Fine-tuning entry point: every voxel encoded, no masking."""
+        return self(self.voxelize(points, batch_idx, batch_size))
