@@ -236,10 +236,12 @@ class UniM2AE(nn.Module):
 
     def to_volume(self, batch: Batch, lidar: LidarDecoderOutput | None, camera: CameraState | None) -> Volumes:
         """Both modalities into the unified volume ``[B, C_vol, X, Y, Z]``."""
-        return Volumes(
-            lidar=self.lidar_to_volume(lidar.feats, lidar.coords_bzyx, batch.batch_size) if lidar is not None else None,
-            camera=self.camera_to_volume(camera.grid, batch.lidar2img, batch.image_size) if camera is not None else None,
-        )
+        vol_lidar = vol_camera = None
+        if lidar is not None:
+            vol_lidar = self.lidar_to_volume(lidar.feats, lidar.coords_bzyx, batch.batch_size)
+        if camera is not None:
+            vol_camera = self.camera_to_volume(camera.grid, batch.lidar2img, batch.image_size)
+        return Volumes(lidar=vol_lidar, camera=vol_camera)
 
     def interact(self, volumes: Volumes) -> Volumes:
         """MMIM over the modality volumes (levels in the order LiDAR, camera as official)."""

@@ -66,7 +66,8 @@ def test_lidar_only_pretraining_halves_its_loss_on_the_real_frame(real_frame, re
     pts = _real_points(real_frame, real_expected)
     batch = _lidar_batch(pts, torch.zeros(len(pts), dtype=torch.long), 1)
     base = tiny()
-    cfg = dataclasses.replace(base, modalities="lidar", lidar=_cfg(), fusion=dataclasses.replace(base.fusion, mmim=False))
+    no_mmim = dataclasses.replace(base.fusion, mmim=False)
+    cfg = dataclasses.replace(base, modalities="lidar", lidar=_cfg(), fusion=no_mmim)
     model = UniM2AE(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=5e-3)
     history = []
