@@ -9,12 +9,15 @@ cosine with a 1000-iteration linear warm-up from 0.1×, min ratio 1e-7, grad-nor
 from __future__ import annotations
 
 import dataclasses
+import typing
 from dataclasses import dataclass
 from typing import Literal
 
 from unim2ae.config import ConfigError, preset_of
 
 AmpMode = Literal["auto", "bf16", "fp16", "off"]
+LrPolicy = Literal["cosine", "cyclic", "cosine_epoch"]
+MomentumPolicy = Literal["constant", "cyclic"]
 
 
 @dataclass(frozen=True)
@@ -28,7 +31,18 @@ class TrainConfig:
         accum_steps: micro-batches accumulated per optimizer step.
         lr, weight_decay, betas, eps: AdamW.
         exempt_norm_bias_embed: no weight decay for biases, norms, embeddings, tokens (official: off).
-        warmup_steps, warmup_ratio, min_lr_ratio: the schedule (:func:`unim2ae.train.schedule.lr_at`).
+        warmup_steps, warmup_ratio, min_lr_ratio: the warm-up and end of the ``cosine`` and
+            ``cosine_epoch`` policies (:func:`unim2ae.train.schedule.lr_at`, ``cosine_epoch_lr_at``;
+            official fine-tuning ``cosine_epoch``: 500, 1/3, 1e-3); ``cyclic`` has no warm-up.
+        lr_policy: ``cosine`` (per iteration over the whole run; pre-training), ``cyclic`` (mmcv
+            one-cycle by iteration) or ``cosine_epoch`` (mmcv CosineAnnealing by epoch), see
+            :func:`unim2ae.train.schedule.schedule_at`.
+        momentum_policy: ``constant`` (β1 stays ``betas[0]``; pre-training) or ``cyclic`` (mmcv
+            CyclicMomentum: β1 → β1·r0 → β1·r1; β2 untouched), independent of ``lr_policy``.
+        cyclic_lr_target_ratio: ``cyclic`` lr (peak, end) as multiples of ``lr`` (official (10, 1e-4)).
+        cyclic_momentum_target_ratio: cyclic β1 (trough, end) as multiples of ``betas[0]``
+            (official (0.85/0.95, 1)).
+        cyclic_step_ratio_up: both cyclic policies rise/fall for ``int(ratio · steps)`` steps first (0.4).
         clip_grad_norm: max L2 norm of all gradients; 0 disables clipping (the norm is still logged).
         amp: ``auto`` = bf16 on GPUs that support it, else fp16 with a GradScaler; fp32 on CPU.
         loss_scale_init: initial GradScaler scale for fp16 (official: a static 32).
@@ -61,6 +75,11 @@ class TrainConfig:
     warmup_steps: int = 1000
     warmup_ratio: float = 0.1
     min_lr_ratio: float = 1e-7
+    lr_policy: LrPolicy = "cosine"
+    momentum_policy: MomentumPolicy = "constant"
+    cyclic_lr_target_ratio: tuple[float, float] = (10.0, 1e-4)
+    cyclic_momentum_target_ratio: tuple[float, float] = (0.85 / 0.95, 1.0)
+    cyclic_step_ratio_up: float = 0.4
     clip_grad_norm: float = 35.0
     amp: AmpMode = "auto"
     loss_scale_init: float = 32.0
@@ -93,6 +112,21 @@ class TrainConfig:
             raise ConfigError(f"train.lr must be > 0, got {self.lr}")
         if not (0.0 <= self.warmup_ratio <= 1.0 and 0.0 <= self.min_lr_ratio <= 1.0):
             raise ConfigError("train.warmup_ratio and train.min_lr_ratio must lie in [0, 1]")
+        self._check_schedule()
+
+    def _check_schedule(self) -> None:
+        for name, allowed in (("lr_policy", LrPolicy), ("momentum_policy", MomentumPolicy)):
+            if getattr(self, name) not in typing.get_args(allowed):
+                raise ConfigError(f"train.{name}: {getattr(self, name)!r} is not one of {typing.get_args(allowed)}")
+        if not 0.0 <= self.cyclic_step_ratio_up < 1.0:
+            raise ConfigError(f"train.cyclic_step_ratio_up must lie in [0, 1), got {self.cyclic_step_ratio_up}")
+        for name in ("cyclic_lr_target_ratio", "cyclic_momentum_target_ratio"):
+            ratio = getattr(self, name)
+            if len(ratio) != 2 or not all(r > 0 for r in ratio):
+                raise ConfigError(f"train.{name} must be two numbers > 0, got {ratio}")
+        if not all(0.0 <= self.betas[0] * r < 1.0 for r in self.cyclic_momentum_target_ratio):
+            raise ConfigError(f"train.cyclic_momentum_target_ratio {self.cyclic_momentum_target_ratio} takes "
+                              f"beta1 = {self.betas[0]} outside [0, 1)")
 
     @classmethod
     def paper(cls) -> TrainConfig:

@@ -3,7 +3,7 @@
 Any ``nn.Module`` whose ``forward(batch)`` returns an object with ``.loss`` (scalar tensor) and
 ``.terms`` (name → scalar tensor) trains here. One optimizer step, top to bottom::
 
-    lr = lr_at(step)                                 # pure function of the step
+    lr, beta1 = schedule_at(step)                    # pure function of the step
     for each of accum_steps micro-batches:           # DDP syncs gradients only on the last one
         with autocast:  out = model(batch)           # the one autocast context
         scaler.scale(out.loss / accum).backward()
@@ -53,7 +53,7 @@ from unim2ae.train.distributed import (
 from unim2ae.train.fault_injection import maybe_pause
 from unim2ae.train.logging import RunLogger
 from unim2ae.train.optim import build_adamw
-from unim2ae.train.schedule import lr_at, set_lr
+from unim2ae.train.schedule import schedule_at, set_beta1, set_lr
 
 STATE_FORMAT = 1
 
@@ -193,9 +193,11 @@ class _Trainer:
     # ------------------------------------------------------------------------------------ step
     def step(self, batches: Iterator) -> dict:
         cfg, st = self.cfg, self.state
-        lr = lr_at(st.step, base_lr=cfg.lr, total_steps=self.total_steps, warmup_steps=cfg.warmup_steps,
-                   warmup_ratio=cfg.warmup_ratio, min_lr_ratio=cfg.min_lr_ratio)
+        lr, beta1 = schedule_at(cfg, st.step, total_steps=self.total_steps,
+                                steps_per_epoch=self.sampler.steps_per_epoch)
         set_lr(self.optimizer, lr)
+        if beta1 is not None:
+            set_beta1(self.optimizer, beta1)
         self.optimizer.zero_grad(set_to_none=True)
         net = self.ddp if self.ddp is not None else self.model
         loss_sum, terms_sum, data_s = torch.zeros((), device=self.device), {}, 0.0
@@ -244,6 +246,8 @@ class _Trainer:
                   "data_s": data_s, "skipped": bad}
         if self.amp.scaler:
             record["loss_scale"] = scale
+        if beta1 is not None:
+            record["beta1"] = beta1
         return record
 
     # ------------------------------------------------------------------------------------- run
