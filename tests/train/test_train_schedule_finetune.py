@@ -66,6 +66,9 @@ def test_cyclic_lr_and_momentum_monotone_pieces():
 @pytest.mark.parametrize("step, expected", [(0, 0.9), (400, 0.9 * 0.85 / 0.95), (T, 0.9)])
 def test_cyclic_momentum_replayed_values(step, expected):
     assert cyclic_momentum_at(step, base_beta1=0.9, total_steps=T) == pytest.approx(expected, rel=1e-12)
+
+
+def test_cyclic_momentum_trough_is_the_replayed_number():
     assert round(cyclic_momentum_at(400, base_beta1=0.9, total_steps=T), 5) == 0.80526
 
 
