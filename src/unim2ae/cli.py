@@ -17,6 +17,7 @@ COMMANDS: dict[str, str] = {
     "demo": "demo",
     "evaluate": "evaluate",
     "export": "export",
+    "finetune": "finetune",
     "make-demo-data": "make_demo_data",
     "pretrain": "pretrain",
     "visualize": "visualize",

@@ -1,0 +1,139 @@
+"""``unim2ae finetune``: fine-tune (pre-trained) encoders for 3-D detection; ``--resume RUN_DIR`` continues exactly.
+
+    unim2ae finetune --task detection --modalities lidar --data D --version V --split S --preset paper|tiny
+                     --init ENCODERS.safetensors|none --out RUN [--gt-database DIR] [--label-fraction F]
+                     [--epochs N | --steps N] [--batch-size B] [--a.b=value ...]
+    torchrun --nproc_per_node=8 -m unim2ae finetune ...            # DDP, as pre-training
+
+The loop is the pre-training one (checkpoints, exact resume, DDP, AMP, NaN guard, JSONL/TensorBoard, progress
+bar); ``RUN/init.json`` records which pre-trained tensors were loaded, which are missing and which were unused.
+"""
+
+from __future__ import annotations
+
+from unim2ae.commands.pretrain import _is_main, normalize_overrides
+
+HELP = "fine-tune for 3-D detection (TransFusion-L-SST), from a pre-training export or from scratch"
+ACCEPTS_OVERRIDES = True
+
+
+def add_arguments(parser) -> None:
+    from unim2ae.config import PRESETS
+    from unim2ae.data.detection.fraction import FRACTION_RESIDUES
+
+    parser.add_argument("--task", choices=("detection",), default=None, help="the downstream task")
+    parser.add_argument("--modalities", choices=("lidar",), default="lidar",
+                        help="input modalities of the detector (lidar: TransFusion-L-SST / UniM2AE-L)")
+    parser.add_argument("--data", help="nuScenes-format dataroot")
+    parser.add_argument("--version", default=None, help="table folder (default v1.0-mini)")
+    parser.add_argument("--split", default=None,
+                        help="official split to train on (e.g. train, mini_train); default: all keyframes")
+    parser.add_argument("--preset", choices=tuple(PRESETS), default=None,
+                        help="detector + data + schedule preset (default paper): "
+                        + "; ".join(f"{k} = {v}" for k, v in PRESETS.items()))
+    parser.add_argument("--init", default=None, metavar="EXPORT|CHECKPOINT|none",
+                        help="pre-trained weights for the LiDAR encoder: an `unim2ae export` file or a pre-training "
+                        "checkpoint/run directory; `none` trains from scratch (required for a new run)")
+    parser.add_argument("--gt-database", default=None, metavar="DIR",
+                        help="GT database from `unim2ae build-gt-database` (the paper preset pastes objects)")
+    parser.add_argument("--label-fraction", type=float, default=None, choices=sorted(FRACTION_RESIDUES),
+                        help="train on this fraction of the keyframes (official rule: by timestamp, modulo 5)")
+    parser.add_argument("--out", help="run directory (config.yaml, init.json, metrics.jsonl, checkpoints/)")
+    length = parser.add_mutually_exclusive_group()
+    length.add_argument("--epochs", type=int, default=None, help="run length in epochs")
+    length.add_argument("--steps", type=int, default=None, help="run length in optimizer steps")
+    parser.add_argument("--batch-size", type=int, default=None, help="samples per process per step")
+    parser.add_argument("--resume", metavar="RUN_DIR", default=None,
+                        help="continue the fine-tuning run in RUN_DIR from its newest checkpoint")
+    parser.epilog = ("Any other setting is a dotted override, e.g. --train.lr=2e-4 --model.head.num_proposals=100 "
+                     "--data.gt_paste_stop_epoch=-1 (see RUN_DIR/config.yaml for the keys).")
+
+
+def prepare(args):
+    """Resolve the run config and directory; returns ``(cfg, run_dir, resume, index)``."""
+    import dataclasses
+    from pathlib import Path
+
+    from unim2ae.config import ConfigError, apply_overrides
+    from unim2ae.downstream import run_config as frc
+    from unim2ae.train import run_config as rc
+    from unim2ae.train.checkpoint import latest_checkpoint
+    from unim2ae.train.config import with_length
+
+    overrides = normalize_overrides(getattr(args, "overrides", []) or [])
+    if args.resume:
+        run_dir = Path(args.resume)
+        if args.out and Path(args.out).resolve() != run_dir.resolve():
+            raise ConfigError("--resume RUN_DIR continues RUN_DIR; do not give another --out")
+        for name in ("preset", "version", "split", "batch_size", "init", "label_fraction", "gt_database"):
+            if getattr(args, name) is not None:
+                flag = "--" + name.replace("_", "-")
+                raise ConfigError(f"{flag} cannot change on --resume (it is in {run_dir}/config.yaml)")
+        cfg = frc.load(run_dir / "config.yaml")
+        if args.data:
+            cfg = dataclasses.replace(cfg, source=dataclasses.replace(cfg.source, root=str(args.data)))
+        cfg = dataclasses.replace(cfg, train=with_length(cfg.train, epochs=args.epochs, steps=args.steps))
+        cfg = apply_overrides(cfg, overrides)
+        if latest_checkpoint(run_dir / "checkpoints") is None:
+            raise ConfigError(f"{run_dir}: nothing to resume (no checkpoint under {run_dir / 'checkpoints'})")
+        return cfg, run_dir, True, None
+    if args.task is None:
+        raise ConfigError("give --task detection")
+    if not args.data or not args.out:
+        raise ConfigError("give --data DATAROOT and --out RUN_DIR (or --resume RUN_DIR)")
+    if args.init is None:
+        raise ConfigError("give --init ENCODERS.safetensors (or a pre-training run) or --init none (from scratch)")
+    run_dir = Path(args.out)
+    if latest_checkpoint(run_dir / "checkpoints") is not None:
+        raise ConfigError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --out")
+    init = "" if args.init.lower() == "none" else str(Path(args.init).resolve())
+    source = rc.DataSource(root=str(args.data), version=args.version or "v1.0-mini", split=args.split or "")
+    index = rc.open_index(source)
+    cfg = frc.resolve(args.preset or "paper", source, init=init, gt_database=args.gt_database or "",
+                      label_fraction=args.label_fraction, epochs=args.epochs, steps=args.steps,
+                      batch_size=args.batch_size, overrides=overrides)
+    return cfg, run_dir, False, index
+
+
+def run(args) -> int:
+    from unim2ae.config import ConfigError
+    from unim2ae.data.errors import DataError
+    from unim2ae.downstream import run_config as frc
+    from unim2ae.downstream.init import InitError, load_pretrained, report_json
+    from unim2ae.train.checkpoint import CheckpointError, write_atomic
+    from unim2ae.train.loop import NonFiniteLossError, pretrain
+
+    try:
+        cfg, run_dir, resume, index = prepare(args)
+        dataset = frc.build_dataset(cfg, train=True, index=index)
+        model = frc.build_model(cfg)
+        report = load_pretrained(model, cfg.init) if (cfg.init and not resume) else None
+    except (ConfigError, DataError, CheckpointError, InitError, KeyError, ValueError) as e:
+        print(f"finetune: {e}")
+        return 2
+    text = frc.dumps(cfg)
+    if _is_main():
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_atomic(run_dir / "config.yaml", text)
+        if report is not None:
+            write_atomic(run_dir / "init.json", report_json(report) + "\n")
+            print(report.summary())
+        elif not resume:
+            print("finetune: no --init: every parameter starts from its initialisation (scratch)")
+        verb = "resuming" if resume else "starting"
+        print(f"finetune: {verb} {run_dir} (task {cfg.task}, preset {cfg.preset}, {len(dataset)} samples per epoch, "
+              f"{sum(p.numel() for p in model.parameters()):,} parameters)")
+    try:
+        result = pretrain(model, dataset, cfg.train, run_dir, config_yaml=text, resume=resume)
+    except NonFiniteLossError as e:
+        print(f"finetune: aborted: {e}")
+        return 3
+    except (CheckpointError, DataError) as e:
+        print(f"finetune: {e}")
+        return 2
+    if _is_main():
+        last = result.history[-1] if result.history else {}
+        state = "interrupted" if result.interrupted else "done"
+        print(f"finetune: {state} at step {result.steps}; last loss {last.get('loss', float('nan')):.4f}; "
+              f"checkpoint {result.checkpoint}")
+    return 0

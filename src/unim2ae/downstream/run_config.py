@@ -1,0 +1,169 @@
+"""The whole fine-tuning run as one config: task, data source, detector, data pipeline, training, init.
+
+``RUN_DIR/config.yaml`` is this dataclass (it carries ``task: detection``, which tells fine-tuning checkpoints
+from pre-training ones); ``unim2ae finetune --resume RUN_DIR`` rebuilds the run from it alone. Resolution order
+(:func:`resolve`): the named preset (model + data + train) -> ``--epochs/--steps/--batch-size`` -> dotted overrides.
+
+Presets (:data:`unim2ae.config.PRESETS`):
+- ``paper``: TransFusion-L-SST as ``sstv2.yaml`` (official-downstream §3-§4, §8): AdamW lr 1e-4, wd 0.01, betas
+  (0.9, 0.999), mmcv cyclic lr (x10 at 40 %) and beta1 cycle, clip 35, 20 epochs, 4 samples per GPU, GT paste in
+  epochs 0-14, CBGS.
+- ``tiny``: the same structure on a CPU: the tiny detector, 2 sweeps, no GT paste and no CBGS (a few keyframes).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import yaml
+
+from unim2ae.config import ConfigError, apply_overrides, check_preset, from_dict, preset_of, to_dict
+from unim2ae.data.detection.config import DetectionDataConfig
+from unim2ae.downstream.detection.model import DetectorConfig
+from unim2ae.train.config import TrainConfig, with_length
+from unim2ae.train.run_config import DataSource
+
+
+def finetune_train_paper() -> TrainConfig:
+    """The official LiDAR-only detection schedule (§8.1 ``sstv2``; 8 GPUs x 4 samples)."""
+    return dataclasses.replace(
+        TrainConfig.paper(), epochs=20, batch_size=4, lr=1e-4, weight_decay=0.01, betas=(0.9, 0.999),
+        warmup_steps=0, lr_policy="cyclic", momentum_policy="cyclic", ckpt_interval=2000, keep_last=4,
+    )
+
+
+def finetune_train_tiny() -> TrainConfig:
+    """A CPU run of a few minutes: the official schedule shape at a larger rate."""
+    return dataclasses.replace(
+        TrainConfig.tiny(), epochs=20, batch_size=2, lr=1e-3, weight_decay=0.01, betas=(0.9, 0.999),
+        warmup_steps=0, lr_policy="cyclic", momentum_policy="cyclic",
+    )
+
+
+@dataclass(frozen=True)
+class FinetuneRunConfig:
+    """Everything a fine-tuning run needs; written to ``RUN_DIR/config.yaml`` and every checkpoint.
+
+    Attributes:
+        task: ``detection`` (BEV segmentation comes with its own issue).
+        init: a pre-training export (``.safetensors``) or checkpoint to start the encoder from; ``""`` = scratch.
+        gt_database: the folder written by ``unim2ae build-gt-database`` (needed while GT paste runs).
+        cbgs: class-balanced resampling of the training keyframes (official CBGS).
+    """
+
+    task: Literal["detection"] = "detection"
+    preset: str = "paper"
+    source: DataSource = field(default_factory=DataSource)
+    model: DetectorConfig = field(default_factory=DetectorConfig)
+    data: DetectionDataConfig = field(default_factory=DetectionDataConfig.paper)
+    train: TrainConfig = field(default_factory=finetune_train_paper)
+    init: str = ""
+    gt_database: str = ""
+    cbgs: bool = True
+
+    def __post_init__(self) -> None:
+        check_preset(self.preset, "fine-tuning")
+
+
+def run_preset(name: str) -> FinetuneRunConfig:
+    check_preset(name, "fine-tuning")
+    if name == "paper":
+        return FinetuneRunConfig()
+    return FinetuneRunConfig(
+        preset=name,
+        model=preset_of(DetectorConfig, name),
+        data=dataclasses.replace(DetectionDataConfig.tiny(), gt_paste_stop_epoch=-1),
+        train=finetune_train_tiny(),
+        cbgs=False,
+    )
+
+
+def resolve(
+    preset: str,
+    source: DataSource,
+    *,
+    init: str = "",
+    gt_database: str = "",
+    label_fraction: float | None = None,
+    epochs: int | None = None,
+    steps: int | None = None,
+    batch_size: int | None = None,
+    overrides: list[str] = (),
+) -> FinetuneRunConfig:
+    cfg = dataclasses.replace(run_preset(preset), source=source, init=init, gt_database=gt_database)
+    if label_fraction is not None:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, label_fraction=label_fraction))
+    train = with_length(cfg.train, epochs=epochs, steps=steps)
+    if batch_size is not None:
+        train = dataclasses.replace(train, batch_size=batch_size)
+    return apply_overrides(dataclasses.replace(cfg, train=train), list(overrides))
+
+
+def dumps(cfg: FinetuneRunConfig) -> str:
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
+def loads(text: str, where: str = "config") -> FinetuneRunConfig:
+    try:
+        data = yaml.safe_load(text)
+        if not isinstance(data, dict):
+            raise ConfigError("expected a mapping at the top level")
+        if data.get("task") != "detection":
+            raise ConfigError(f"not a detection fine-tuning config (task {data.get('task', 'pretrain')!r})")
+        return from_dict(FinetuneRunConfig, data)
+    except (yaml.YAMLError, ConfigError, TypeError, ValueError) as e:
+        raise ConfigError(f"{where}: {e}") from e
+
+
+def load(path: str | Path) -> FinetuneRunConfig:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read the run config ({e})") from e
+    return loads(text, str(path))
+
+
+def build_model(cfg: FinetuneRunConfig):
+    """A freshly initialised detector (seeded by ``train.seed``); ``cfg.init`` is applied by the caller."""
+    import torch
+
+    from unim2ae.downstream.detection.model import TransFusionL
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(cfg.train.seed)
+        return TransFusionL(cfg.model)
+
+
+def keyframes_of(cfg: FinetuneRunConfig, split: str | None = None, index=None):
+    from unim2ae.train.run_config import open_index
+
+    index = index if index is not None else open_index(cfg.source)
+    split = cfg.source.split if split is None else split
+    keyframes = index.select(split) if split else index.keyframes
+    if len(keyframes) == 0:
+        raise ConfigError(f"{cfg.source.root}: no keyframes in split {split or '(all)'!r}")
+    return keyframes
+
+
+def build_dataset(cfg: FinetuneRunConfig, train: bool = True, index=None, split: str | None = None):
+    """The training (CBGS-wrapped when ``cfg.cbgs``) or test-mode :class:`DetectionDataset` of the run."""
+    from unim2ae.data.detection.cbgs import CBGSDataset
+    from unim2ae.data.detection.dataset import DetectionDataset
+    from unim2ae.data.detection.gt_database import load_gt_database
+
+    db = None
+    if train and cfg.data.gt_paste_stop_epoch > 0:
+        if not cfg.gt_database:
+            raise ConfigError(f"preset {cfg.preset!r} pastes GT objects in epochs 0-{cfg.data.gt_paste_stop_epoch - 1}"
+                              ": give --gt-database DIR (from `unim2ae build-gt-database`) or "
+                              "--data.gt_paste_stop_epoch=-1")
+        db = load_gt_database(cfg.gt_database)
+    dataset = DetectionDataset(keyframes_of(cfg, split, index), cfg.data, cfg.model.lidar.grid, train=train,
+                               seed=cfg.train.seed, gt_database=db)
+    if train and cfg.cbgs:
+        dataset = CBGSDataset(dataset, seed=cfg.train.seed)
+    return dataset
