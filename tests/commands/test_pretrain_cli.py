@@ -75,7 +75,7 @@ def test_pretrain_resume_visualize_export(demo_root, tmp_path):
         module = fresh.get_submodule(part["module"])
         for k, v in module.state_dict().items():
             assert torch.equal(v, a.weights[f"{part['module']}.{k}"]), (name, k)
-    swin = rc.build_model(cfg).camera.encoder  # a standalone freshly built module
+    swin = rc.build_model(cfg).camera  # a standalone freshly built MaskedSwin
     load_part(swin, out, "camera_swin")
 
 
