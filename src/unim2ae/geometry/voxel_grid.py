@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import torch
 
+from unim2ae.ops.scatter import cell_reference_points
+
 
 @dataclass(frozen=True)
 class VoxelGrid:
@@ -148,13 +150,18 @@ class VoxelGrid:
         vs = torch.tensor(self.voxel_size, dtype=torch.float32, device=device)
         return (idx + 0.5) * vs + lo
 
+    def pillar_anchors(self, num_anchors: int, device: torch.device | str | None = None) -> torch.Tensor:
+        """Metric reference points of every cell, ``(X*Y*Z, A, 3)`` fp32 (x, y, z), cells x-major: ``A = 1`` is the
+        cell centre, otherwise the centres of ``A`` equal slices of the cell along z (BEVFormer's z-anchors)."""
+        centres = self.dense_centers(device).reshape(-1, 3)
+        dz = (torch.arange(num_anchors, dtype=torch.float32, device=device) + 0.5) / num_anchors - 0.5
+        anchors = centres[:, None, :].repeat(1, num_anchors, 1)
+        anchors[..., 2] += dz * self.voxel_size[2]
+        return anchors
+
     def reference_points(self, device: torch.device | str | None = None) -> torch.Tensor:
         """Normalised cell centres ``(i + 0.5) / N`` in ``[0, 1]``, ``[X, Y, Z, 3]`` (x, y, z)."""
-        X, Y, Z = self.grid_size
-        size = torch.tensor([X, Y, Z], dtype=torch.float32, device=device)
-        lo = torch.tensor(self.min_xyz, dtype=torch.float32, device=device)
-        vs = torch.tensor(self.voxel_size, dtype=torch.float32, device=device)
-        return ((self.dense_centers(device) - lo) / vs) / size
+        return cell_reference_points(self.grid_size, device)
 
     def normalize(self, xyz: torch.Tensor) -> torch.Tensor:
         """Metric ``(..., 3)`` -> range-normalised ``[0, 1]`` per axis."""

@@ -76,6 +76,23 @@ def flat_xyz_index(coords_bzyx: torch.Tensor, grid_xyz: tuple[int, int, int]) ->
     return ((b * X + x) * Y + y) * Z + z
 
 
+def cell_reference_points(grid_xyz: tuple[int, int, int], device=None) -> torch.Tensor:
+    """Normalised cell centres ``(i + 0.5) / N`` per axis of a dense volume, ``[X, Y, Z, 3]`` fp32 in (x, y, z),
+    indexed like the volume (``.reshape(-1, 3)`` is the x-major token order)."""
+    axes = [(torch.arange(n, dtype=torch.float32, device=device) + 0.5) / n for n in grid_xyz]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1)
+
+
+def volume_to_tokens(volume: torch.Tensor) -> torch.Tensor:
+    """``[B, C, X, Y, Z]`` -> ``(B, X*Y*Z, C)``, x-major (z fastest): the token order of :func:`flat_xyz_index`."""
+    return volume.flatten(2).transpose(1, 2)
+
+
+def tokens_to_volume(tokens: torch.Tensor, grid_xyz: tuple[int, int, int]) -> torch.Tensor:
+    """Inverse of :func:`volume_to_tokens`: ``(B, X*Y*Z, C)`` -> ``[B, C, X, Y, Z]``."""
+    return tokens.transpose(1, 2).reshape(tokens.shape[0], tokens.shape[2], *grid_xyz)
+
+
 def check_cells(coords_bzyx: torch.Tensor, grid_xyz: tuple[int, int, int], batch_size: int | None, where: str) -> None:
     """Raise if a cell lies outside ``batch_size x grid_xyz`` (a host sync: only under :mod:`unim2ae.debug`)."""
     if not debug.enabled() or not coords_bzyx.numel():

@@ -23,6 +23,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from unim2ae import debug
+
 DEFAULT_BUCKETS: tuple[int, ...] = (30, 60, 100, 200, 256)
 
 BiasFn = Callable[[torch.Tensor], "torch.Tensor | None"]
@@ -76,7 +78,7 @@ def window_ids(
     if grid_shape is not None:
         # (c + offset) // ws <= (g - 1 + ws - 1) // ws
         radix = [(g - 1 + w - 1) // w + 1 for g, w in zip(grid_shape, window_shape)]
-        if win.numel() and bool((win >= torch.tensor(radix, device=win.device)).any()):
+        if debug.enabled() and win.numel() and bool((win >= torch.tensor(radix, device=win.device)).any()):
             raise ValueError(f"window_ids: coordinates outside grid_shape {tuple(grid_shape)}")
     else:
         radix = [int(win[:, a].max()) + 1 if win.numel() else 1 for a in range(win.shape[1])]

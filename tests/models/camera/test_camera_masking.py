@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from unim2ae import debug
 from unim2ae.models.camera.masking import MaskTokenGrid, num_visible, random_grid_mask, tokens_to_grid, upsample_mask
 
 
@@ -62,5 +63,5 @@ def test_mask_token_grid_gets_gradients_and_checks_counts():
     grid(tokens, mask, (2, 3)).sum().backward()
     assert torch.equal(grid.mask_token.grad, torch.full((8,), 6.0))
     assert torch.equal(tokens.grad, torch.ones(2, 3, 8))
-    with pytest.raises(ValueError, match="cells per image"):
+    with debug.checks(), pytest.raises(ValueError, match="cells per image"):  # a value check: debug only
         grid(torch.randn(2, 4, 8), mask, (2, 3))

@@ -11,6 +11,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from unim2ae import debug
+
 
 def num_visible(num_cells: int, mask_ratio: float) -> int:
     """Cells kept per image: ``int(num_cells · (1 − ratio))`` as the official ``random_masking``."""
@@ -84,9 +86,10 @@ def tokens_to_grid(
     if mask.shape != (n, h * w):
         raise ValueError(f"tokens_to_grid: mask shape {tuple(mask.shape)} != ({n}, {h * w})")
     visible = ~mask
-    counts = visible.sum(dim=1)
-    if bool((counts != l_vis).any()):
-        raise ValueError(f"tokens_to_grid: mask keeps {counts.tolist()} cells per image, tokens have {l_vis}")
+    if debug.enabled():  # a value check (host sync); masked_scatter below needs only the total to fit
+        counts = visible.sum(dim=1)
+        if bool((counts != l_vis).any()):
+            raise ValueError(f"tokens_to_grid: mask keeps {counts.tolist()} cells per image, tokens have {l_vis}")
     full = mask_token.to(tokens.dtype).expand(n, h * w, c)
     # boolean indexing walks cells in raster order, which is the order of the visible tokens
     full = full.masked_scatter(visible.unsqueeze(-1), tokens)

@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
+from unim2ae import debug
 from unim2ae.models.camera.config import CameraConfig
 from unim2ae.models.camera.masking import upsample_mask
 from unim2ae.ops.window_attention import WindowPlan, plan_windows, window_attention, window_ids
@@ -90,10 +91,11 @@ def merge_children(
         [index_map[pn, py, px], index_map[pn, py + 1, px], index_map[pn, py, px + 1], index_map[pn, py + 1, px + 1]],
         dim=1,
     )
-    if children.numel() and bool((children < 0).any()):
-        raise ValueError("patch merging: a 2×2 block is only partly visible (the mask must live on the final grid)")
+    # shapes only: a visible token outside a complete block leaves the count short (no host sync)
     if 4 * children.shape[0] != coords_nyx.shape[0]:
         raise ValueError("patch merging: some visible tokens belong to no complete 2×2 block")
+    if debug.enabled() and children.numel() and bool((children < 0).any()):  # a value check: a host sync
+        raise ValueError("patch merging: a 2×2 block is only partly visible (the mask must live on the final grid)")
     return torch.stack([pn, py // 2, px // 2], dim=1), children
 
 
@@ -306,15 +308,21 @@ class MaskedSwin(nn.Module):
         if mask.shape != (n, grid[0] * grid[1]) or mask.dtype != torch.bool:
             raise ValueError(f"MaskedSwin: mask must be bool ({n}, {grid[0] * grid[1]}), got "
                              f"{mask.dtype} {tuple(mask.shape)}")
-        l_vis = (~mask).sum(1)
-        if bool((l_vis != l_vis[0]).any()) or int(l_vis[0]) == 0:
-            raise ValueError(
-                f"MaskedSwin: every image must keep the same non-zero number of cells, got {l_vis.tolist()}"
-            )
+        if debug.enabled():  # value checks read the mask back to the host: only when asked for
+            l_vis = (~mask).sum(1)
+            if bool((l_vis != l_vis[0]).any()) or int(l_vis[0]) == 0:
+                raise ValueError(
+                    f"MaskedSwin: every image must keep the same non-zero number of cells, got {l_vis.tolist()}"
+                )
 
         factor = 2 ** (cfg.num_stages - 1)
         stage_grid = (grid[0] * factor, grid[1] * factor)
+        # the one unavoidable sync of the layout: nonzero has a data-dependent length (docs/performance.md)
         coords = torch.nonzero(~upsample_mask(mask, grid, factor))  # (L, 3) raster order, image-major
+        kept = coords.shape[0] // factor**2  # visible final-grid cells, all images (a shape: no further sync)
+        if kept == 0 or kept % n:  # unequal counts that still divide are caught under debug only
+            raise ValueError(f"MaskedSwin: every image must keep the same non-zero number of cells, "
+                             f"got {kept} visible cells over {n} images")
         x = self.patch_embed(imgs, coords)
         for stage in self.layers:
             layout = self._layout(coords, n, stage_grid)
@@ -328,4 +336,4 @@ class MaskedSwin(nn.Module):
                 x = stage.downsample(x, children)
                 stage_grid = (stage_grid[0] // 2, stage_grid[1] // 2)
         x = self.norm(x)
-        return CameraEncoding(tokens=x.view(n, int(l_vis[0]), cfg.out_dim), mask=mask, grid_hw=grid)
+        return CameraEncoding(tokens=x.view(n, x.shape[0] // n, cfg.out_dim), mask=mask, grid_hw=grid)

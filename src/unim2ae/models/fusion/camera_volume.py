@@ -34,12 +34,7 @@ def query_anchors(grid: VoxelGrid, num_anchors: int, device=None) -> torch.Tenso
     ``A = 1`` is the cell centre (official: the 8 m pillar's centre, z = -1 m); otherwise the anchors
     are the centres of ``A`` equal slices of the cell along z.
     """
-    centres = grid.dense_centers(device).reshape(-1, 3)  # (Q, 3)
-    vz = grid.voxel_size[2]
-    dz = (torch.arange(num_anchors, dtype=torch.float32, device=device) + 0.5) / num_anchors - 0.5
-    anchors = centres[:, None, :].repeat(1, num_anchors, 1)
-    anchors[..., 2] += dz * vz
-    return anchors
+    return grid.pillar_anchors(num_anchors, device)
 
 
 @dataclass(frozen=True)

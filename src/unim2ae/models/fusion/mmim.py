@@ -21,23 +21,17 @@ from torch import nn
 from unim2ae.models.fusion.config import FusionConfig
 from unim2ae.models.fusion.deformable import DeformableAttention
 from unim2ae.ops.pos_embed import sine_embed_3d
+from unim2ae.ops.scatter import cell_reference_points, tokens_to_volume, volume_to_tokens
 
 
 def volume_reference_points(grid_xyz: tuple[int, int, int], device=None) -> torch.Tensor:
-    """Normalised cell centres ``(i + 0.5) / N`` of an x-major volume, ``(X*Y*Z, 3)`` in (z, y, x)."""
-    axes = [(torch.arange(n, dtype=torch.float32, device=device) + 0.5) / n for n in grid_xyz]
-    gx, gy, gz = torch.meshgrid(*axes, indexing="ij")
-    return torch.stack([gz, gy, gx], -1).reshape(-1, 3)
+    """Normalised cell centres of an x-major volume, ``(X*Y*Z, 3)`` in the op's (z, y, x) order."""
+    return cell_reference_points(grid_xyz, device).reshape(-1, 3).flip(-1)
 
 
-def to_tokens(volume: torch.Tensor) -> torch.Tensor:
-    """``[B, C, X, Y, Z]`` -> ``(B, X*Y*Z, C)`` (x-major)."""
-    return volume.flatten(2).transpose(1, 2)
-
-
-def from_tokens(tokens: torch.Tensor, grid_xyz: tuple[int, int, int]) -> torch.Tensor:
-    """Inverse of :func:`to_tokens`."""
-    return tokens.transpose(1, 2).reshape(tokens.shape[0], tokens.shape[2], *grid_xyz)
+# the x-major volume <-> token layout lives in ops/scatter
+to_tokens = volume_to_tokens
+from_tokens = tokens_to_volume
 
 
 class MMIMLayer(nn.Module):

@@ -5,6 +5,11 @@ Per point: the raw features (x, y, z, intensity, dt), the offset to the mean of 
 Linear (no bias) -> BatchNorm1d -> ReLU over the points, then a per-voxel max; all but the last
 layer concatenate the voxel maximum back onto every point.
 
+Precision: the decorations are computed in fp32 and the first layer (the only one that sees raw
+coordinates) runs in fp32 whatever autocast says: bf16 keeps 8 significant bits, so a raw x of 32-64 m
+moves in steps of 0.25 m (half a paper voxel) and the within-voxel position would be lost. The later
+layers see features, and run in the autocast dtype (docs/fidelity.md L11).
+
 Axis names: ``P`` points, ``V`` voxels, ``C`` channels.
 """
 
@@ -13,6 +18,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from unim2ae.geometry.precision import full_precision
 from unim2ae.geometry.voxel_grid import VoxelGrid
 from unim2ae.ops.scatter import scatter_max, scatter_mean
 from unim2ae.ops.voxelize import Voxelization
@@ -64,7 +70,11 @@ class DynamicVFE(nn.Module):
         decorated = point_decorations(points, vox, self.grid)
         x = decorated
         for i, layer in enumerate(self.vfe_layers):
-            x = layer(x)
+            if i == 0:
+                with full_precision():  # raw xyz: 0.25 m steps at 32-64 m in bf16
+                    x = layer(x.float())
+            else:
+                x = layer(x)
             voxel = scatter_max(x, vox.point2voxel, vox.num_voxels)
             if i < len(self.vfe_layers) - 1:
                 x = torch.cat([x, voxel.index_select(0, vox.point2voxel)], dim=1)
