@@ -200,3 +200,46 @@ def test_paper_preset_on_a_256x704_camera_gives_44_visible_768_d_tokens():
     assert bool(torch.isfinite(enc.tokens).all())
     norms = [m for m in model.modules() if isinstance(m, torch.nn.LayerNorm)]
     assert len(norms) == 2 + 2 * 12 + 3 and all(m.eps == 1e-6 for m in norms)  # embed, final, blocks, merges
+
+
+def test_multi_scale_features_dense_shapes_values_and_names():
+    """``out_stages`` (mmdet's out_indices) returns each stage's pre-merging map; the last is the final tokens."""
+    torch.manual_seed(0)
+    cfg = replace(CameraConfig.tiny(), out_stages=(1, 2, 3))
+    model = MaskedSwin(cfg).eval()
+    plain = MaskedSwin(CameraConfig.tiny()).eval()
+    plain.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith(("norm1.", "norm2."))})
+    names = {n for n, _ in model.named_parameters()} - {n for n, _ in plain.named_parameters()}
+    assert names == {"norm1.weight", "norm1.bias", "norm2.weight", "norm2.bias"}  # mmdet norm3 is `norm`
+    assert model.out_norm(3) is model.norm
+    for m in (model.norm1, model.norm2):  # non-trivial affine so the test sees which norm ran
+        torch.nn.init.normal_(m.weight)
+        torch.nn.init.normal_(m.bias)
+    imgs = torch.randn(2, 3, 64, 128)
+    captured = {}
+    for i in (1, 2):  # the stage output before its downsample, captured at the PatchMerging input
+        model.layers[i].downsample.register_forward_hook(lambda m, a, o, i=i: captured.__setitem__(i, a[0]))
+    with torch.no_grad():
+        enc = model(imgs)
+        base = plain(imgs)
+    assert [tuple(f.shape) for f in enc.features] == [(2, 32, 8, 16), (2, 64, 4, 8), (2, 128, 2, 4)]
+    assert plain(imgs).features == ()
+    torch.testing.assert_close(enc.tokens, base.tokens)  # the extra norms change nothing else
+    last = enc.features[-1].flatten(2).transpose(1, 2)  # (N, h*w, C) raster order
+    torch.testing.assert_close(last, enc.tokens)
+    for k, i in enumerate((1, 2)):
+        h, w = enc.features[k].shape[-2:]
+        want = model.out_norm(i)(captured[i]).view(2, h, w, -1).permute(0, 3, 1, 2)
+        torch.testing.assert_close(enc.features[k], want)
+    # masked: removed cells are zero at every scale, visible ones equal the unmasked maps' layout
+    mask = random_grid_mask(2, (2, 4), 0.5, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        menc = model(imgs, mask)
+    for f in menc.features:
+        factor = f.shape[-1] // 4
+        removed = upsample_mask(mask, (2, 4), factor).view(2, 1, *f.shape[-2:])
+        assert bool((f * removed == 0).all()) and bool((f[~removed.expand_as(f)] != 0).all())
+    with pytest.raises(ValueError, match="out_stages"):
+        CameraConfig(out_stages=(3, 1))
+    with pytest.raises(ValueError, match="out_stages"):
+        CameraConfig(out_stages=(4,))

@@ -26,7 +26,7 @@ def test_vfe_first_layer_is_fp32_under_bf16_autocast():
     vfe = DynamicVFE(FAR, 5, (16, 32)).eval()
     first = vfe.vfe_layers[0]
     got = {}
-    first.register_forward_hook(lambda m, i, o: got.setdefault("out", o))
+    first.register_forward_hook(lambda m, i, o: got.__setitem__("out", o))
     with torch.no_grad():
         ref = first(vfe(pts, vox)[1])
         got.clear()

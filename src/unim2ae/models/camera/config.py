@@ -34,6 +34,9 @@ class CameraConfig:
     attn_buckets: tuple[int, ...] | None = None
     # activation checkpointing of every Swin block while training (official use_checkpoint=True)
     checkpoint: bool = False
+    # stages whose (pre-downsample) maps are also returned as dense features, for an FPN (official
+    # downstream: (1, 2, 3) = /8, /16, /32 at 192/384/768 for Swin-T); () = final tokens only
+    out_stages: tuple[int, ...] = ()
 
     mask_ratio: float = 0.75
     shared_mask: bool = False
@@ -53,6 +56,11 @@ class CameraConfig:
         object.__setattr__(self, "num_heads", heads)
         if self.attn_buckets is not None:
             object.__setattr__(self, "attn_buckets", tuple(int(b) for b in self.attn_buckets))
+        out_stages = tuple(int(s) for s in self.out_stages)
+        object.__setattr__(self, "out_stages", out_stages)
+        if list(out_stages) != sorted(set(out_stages)) or any(not 0 <= s < len(depths) for s in out_stages):
+            raise ValueError(f"CameraConfig: out_stages {out_stages} must be increasing stage indices in "
+                             f"[0, {len(depths)})")
         if len(depths) != len(heads) or not depths:
             raise ValueError(f"CameraConfig: depths {depths} and num_heads {heads} need the same non-zero length")
         if any(d < 1 for d in depths):

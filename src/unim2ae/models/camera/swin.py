@@ -11,7 +11,8 @@ through an explicit 2-D index map (fix of official bug §10.1).
 
 Parameter names follow the Microsoft Swin layout: ``patch_embed.proj``, ``patch_embed.norm``,
 ``layers.{i}.blocks.{j}.{norm1,attn.qkv,attn.proj,attn.relative_position_bias_table,norm2,mlp.fc1,mlp.fc2}``,
-``layers.{i}.downsample.{norm,reduction}`` (end of stage ``i``), ``norm``.
+``layers.{i}.downsample.{norm,reduction}`` (end of stage ``i``), ``norm``; with ``cfg.out_stages`` also
+``norm{s}`` for each requested stage but the last (mmdet's ``norm1``, ``norm2``; its ``norm3`` is ``norm``).
 
 Axis names: ``N`` images (``B·Ncam``), ``L`` visible tokens (all images), ``C`` channels, ``H`` heads,
 ``h, w`` a stage grid.
@@ -108,11 +109,28 @@ class CameraEncoding:
         tokens (N, L_vis, C) visible final-stage tokens after the final LayerNorm, raster order.
         mask (N, h·w) bool, True = removed.
         grid_hw: ``(h, w)`` the final-stage grid (8×22 for 256×704).
+        features: one dense ``(N, C_s, h_s, w_s)`` map per ``cfg.out_stages`` stage ``s`` (stride
+            ``patch · 2^s``), the stage's output before its patch merging, after its own LayerNorm;
+            zeros at removed cells. Empty when ``out_stages`` is ``()``.
     """
 
     tokens: torch.Tensor
     mask: torch.Tensor
     grid_hw: tuple[int, int]
+    features: tuple[torch.Tensor, ...] = ()
+
+
+def tokens_to_dense(
+    x: torch.Tensor, coords_nyx: torch.Tensor, num_images: int, grid_hw: tuple[int, int]
+) -> torch.Tensor:
+    """Visible tokens onto their stage grid, zeros at removed cells.
+
+    Args: x (L, C) tokens, coords_nyx (L, 3) int64 (image, row, col). Returns (N, C, h, w)."""
+    h, w = grid_hw
+    n, y, col = coords_nyx.unbind(1)
+    flat = (n * h + y) * w + col
+    dense = x.new_zeros(num_images * h * w, x.shape[1]).index_copy(0, flat, x)
+    return dense.view(num_images, h, w, -1).permute(0, 3, 1, 2)
 
 
 @dataclass(frozen=True)
@@ -251,7 +269,19 @@ class MaskedSwin(nn.Module):
         self.patch_embed = PatchEmbed(cfg.in_chans, cfg.embed_dim, cfg.patch_size, cfg.norm_eps)
         self.layers = nn.ModuleList(SwinStage(cfg, i) for i in range(cfg.num_stages))
         self.norm = nn.LayerNorm(cfg.out_dim, eps=cfg.norm_eps)
+        # one LayerNorm per requested earlier stage, named as mmdet's out_indices norms; the last stage's map is
+        # the final tokens, normalised by ``norm`` (see :meth:`out_norm`)
+        for stage in cfg.out_stages:
+            if stage < cfg.num_stages - 1:
+                self.add_module(f"norm{stage}", nn.LayerNorm(cfg.stage_dim(stage), eps=cfg.norm_eps))
         self.reset_parameters()
+
+    def out_norm(self, stage: int) -> nn.LayerNorm:
+        """The LayerNorm of stage ``stage``'s dense output: ``norm{stage}``, or the final ``norm`` for the last stage.
+
+        An mmdet Swin-T checkpoint (``out_indices=(1, 2, 3)``) maps as ``backbone.norm1 -> norm1``,
+        ``backbone.norm2 -> norm2`` and ``backbone.norm3 -> norm`` (mmdet has no separate final norm)."""
+        return self.norm if stage == self.cfg.num_stages - 1 else getattr(self, f"norm{stage}")
 
     def reset_parameters(self) -> None:
         """MAE-style init: Xavier-uniform Linears (and the patch conv viewed as a Linear), zero bias,
@@ -324,16 +354,20 @@ class MaskedSwin(nn.Module):
             raise ValueError(f"MaskedSwin: every image must keep the same non-zero number of cells, "
                              f"got {kept} visible cells over {n} images")
         x = self.patch_embed(imgs, coords)
-        for stage in self.layers:
+        features = []
+        for i, stage in enumerate(self.layers):
             layout = self._layout(coords, n, stage_grid)
             for block in stage.blocks:
                 if cfg.checkpoint and self.training and torch.is_grad_enabled():
                     x = checkpoint(block, x, layout, use_reentrant=False)
                 else:
                     x = block(x, layout)
+            if i in cfg.out_stages:
+                features.append(tokens_to_dense(self.out_norm(i)(x), coords, n, stage_grid))
             if stage.downsample is not None:
                 coords, children = merge_children(coords, n, stage_grid)
                 x = stage.downsample(x, children)
                 stage_grid = (stage_grid[0] // 2, stage_grid[1] // 2)
-        x = self.norm(x)
-        return CameraEncoding(tokens=x.view(n, x.shape[0] // n, cfg.out_dim), mask=mask, grid_hw=grid)
+        x = self.norm(x)  # the last stage's map, when requested, is this too (same values)
+        return CameraEncoding(tokens=x.view(n, x.shape[0] // n, cfg.out_dim), mask=mask, grid_hw=grid,
+                              features=tuple(features))
