@@ -1,10 +1,12 @@
-"""``unim2ae evaluate --task detection --results FILE.json --data D --version V (--split S | --scenes a,b) --out DIR``.
+"""``unim2ae evaluate (--checkpoint RUN | --task detection --results FILE.json) --data D --version V
+(--split S | --scenes a,b) --out DIR``.
 
-Evaluates an existing nuScenes detection submission with nuscenes-devkit (mAP, NDS, per-class AP and TP
-errors) on an official split or on named scenes (any scene of the tables, e.g. a synthetic world), and
-writes the devkit's ``metrics_summary.json`` / ``metrics_details.json`` (and with ``--plots`` its PR / TP
-curves) under ``--out``. For now the results file is required: evaluating a checkpoint directly is a
-separate branch of :func:`run` still to come.
+``--checkpoint`` runs a fine-tuned detector (a run directory: its newest checkpoint, or a ``step_*``
+directory) over the chosen keyframes in the test setting, writes the devkit submission
+``DIR/results_nusc.json`` (LiDAR -> ego -> global boxes), then evaluates it; ``--results`` evaluates an
+existing submission. Evaluation is nuscenes-devkit's ``DetectionEval`` (mAP, NDS, per-class AP and TP errors)
+on an official split or on named scenes (any scene of the tables, e.g. a synthetic world); the devkit's
+``metrics_summary.json`` / ``metrics_details.json`` (and with ``--plots`` its PR / TP curves) go under ``--out``.
 """
 
 from __future__ import annotations
@@ -16,9 +18,9 @@ TASKS = ("detection",)
 
 def add_arguments(parser) -> None:
     parser.add_argument("--task", choices=TASKS, default="detection", help="what to evaluate (detection)")
-    parser.add_argument("--results", required=True,
-                        help="submission JSON in the devkit layout (required: evaluating a checkpoint is not "
-                             "supported yet)")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", help="fine-tuning run directory (its newest checkpoint) or step_* directory")
+    source.add_argument("--results", help="an existing submission JSON in the devkit layout")
     parser.add_argument("--data", required=True, help="nuScenes-format dataroot (holds the version folder)")
     parser.add_argument("--version", default="v1.0-trainval", help="table folder, e.g. v1.0-trainval, v1.0-mini")
     which = parser.add_mutually_exclusive_group(required=True)
@@ -53,6 +55,42 @@ def run_results(args) -> int:
     return 0
 
 
-def run(args) -> int:
-    # one branch per input kind; --results is the only one so far (a checkpoint branch comes later)
+def run_checkpoint(args) -> int:
+    """Detect on the chosen keyframes with the checkpoint, write ``OUT/results_nusc.json``, evaluate it."""
+    from pathlib import Path
+
+    from unim2ae.config import ConfigError
+    from unim2ae.data.errors import DataError
+    from unim2ae.downstream.detection.inference import load_detector, predict, write_predictions
+    from unim2ae.train.checkpoint import CheckpointError
+    from unim2ae.train.run_config import DataSource, open_index
+
+    try:
+        cfg, model, c = load_detector(args.checkpoint)
+        source = DataSource(root=str(args.data), version=args.version, max_sweeps=cfg.source.max_sweeps,
+                            cache_dir=cfg.source.cache_dir)
+        index = open_index(source)
+        keyframes = index.select(split=args.split, scenes=scene_list(args.scenes))
+        if len(keyframes) == 0:
+            print(f"evaluate: FAILED: no keyframe of {args.data} ({args.version}) in "
+                  f"{'split ' + args.split if args.split else 'scenes ' + args.scenes}")
+            return 1
+        from unim2ae.data.detection.dataset import DetectionDataset
+
+        dataset = DetectionDataset(keyframes, cfg.data, cfg.model.lidar.grid, train=False, seed=cfg.train.seed)
+        device = "cuda" if cfg.train.device != "cpu" and __import__("torch").cuda.is_available() else "cpu"
+        detections = predict(model, dataset, device=device, progress=cfg.train.progress)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        results = write_predictions(out / "results_nusc.json", keyframes, detections)
+    except (ConfigError, CheckpointError, DataError, KeyError, ValueError) as e:
+        print(f"evaluate: FAILED: {e}")
+        return 1
+    print(f"evaluate: checkpoint {c.path} (step {c.step}, task {cfg.task}): "
+          f"{sum(len(d.boxes) for d in detections)} boxes on {len(keyframes)} keyframes -> {results}")
+    args.results = str(results)
     return run_results(args)
+
+
+def run(args) -> int:
+    return run_checkpoint(args) if args.checkpoint else run_results(args)

@@ -54,9 +54,11 @@ def detection_lidar_paper() -> LidarConfig:
 
 def detection_lidar_tiny() -> LidarConfig:
     """The tiny pre-training encoder (same widths, so tiny exports load) on pillars of 0.4 x 0.4 x 8 m over
-    +-25.6 m (128 x 128 x 1)."""
+    +-25.6 m (128 x 128 x 1); BatchNorm momentum 0.1 so that the running statistics of a run of a few hundred
+    CPU steps settle (the official 0.01 needs thousands of iterations; the weights do not depend on it)."""
     return dataclasses.replace(
-        LidarConfig.tiny(), point_cloud_range=(-25.6, -25.6, -5.0, 25.6, 25.6, 3.0), voxel_size=(0.4, 0.4, 8.0)
+        LidarConfig.tiny(), point_cloud_range=(-25.6, -25.6, -5.0, 25.6, 25.6, 3.0), voxel_size=(0.4, 0.4, 8.0),
+        bn_momentum=0.1,
     )
 
 
@@ -66,6 +68,7 @@ class DetectorConfig:
 
     lidar: LidarConfig = field(default_factory=detection_lidar_paper)
     attached_convs: int = 3
+    attached_bn_momentum: float = 0.01
     bev: BEVDecoderConfig = field(default_factory=BEVDecoderConfig.paper)
     head: TransFusionHeadConfig = field(default_factory=TransFusionHeadConfig.paper)
     post_center_range: tuple[float, float, float, float, float, float] = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
@@ -98,10 +101,12 @@ class DetectorConfig:
 
     @classmethod
     def tiny(cls) -> DetectorConfig:
-        """Same structure, CPU-sized: 128 x 128 pillars, narrow SECOND, a 20-query head on 32 x 32 cells."""
+        """Same structure, CPU-sized: 128 x 128 pillars, narrow SECOND, a 20-query head on 32 x 32 cells; BatchNorm
+        momentum 0.1 everywhere (see :func:`detection_lidar_tiny`)."""
         return cls(
             lidar=detection_lidar_tiny(),
-            bev=BEVDecoderConfig.tiny(),
+            attached_bn_momentum=0.1,
+            bev=dataclasses.replace(BEVDecoderConfig.tiny(), bn_momentum=0.1),
             head=TransFusionHeadConfig.tiny(),
             post_center_range=(-32.8, -32.8, -10.0, 32.8, 32.8, 10.0),
         )
@@ -128,7 +133,8 @@ class TransFusionL(nn.Module):
         self.grid = cfg.lidar.grid
         self.coder = cfg.coder
         self.lidar = LidarEncoder(cfg.lidar)
-        self.attached = AttachedConvs(cfg.lidar.d_model, cfg.attached_convs, dims=2)
+        self.attached = AttachedConvs(cfg.lidar.d_model, cfg.attached_convs, dims=2,
+                                      bn_momentum=cfg.attached_bn_momentum)
         self.decoder = BEVDecoder(cfg.bev)
         self.head = TransFusionHead(cfg.head, cfg.bev.out_channels_total, self.coder)
         self.loss_weights = dataclasses.asdict(cfg.loss_weights)
