@@ -90,8 +90,8 @@ def prepare(args):
     source = rc.DataSource(root=str(args.data), version=args.version or "v1.0-mini", split=args.split or "")
     index = rc.open_index(source)
     cfg = frc.resolve(args.preset or "paper", source, init=init, gt_database=args.gt_database or "",
-                      label_fraction=args.label_fraction, epochs=args.epochs, steps=args.steps,
-                      batch_size=args.batch_size, overrides=overrides)
+                      source_width=rc.source_width(index), label_fraction=args.label_fraction, epochs=args.epochs,
+                      steps=args.steps, batch_size=args.batch_size, overrides=overrides)
     return cfg, run_dir, False, index
 
 

@@ -1,15 +1,19 @@
-"""``unim2ae visualize --checkpoint CKPT --out DIR``: reconstruction pictures of a pre-trained model.
+"""``unim2ae visualize --checkpoint CKPT --out DIR``: pictures of a pre-training or a fine-tuning checkpoint.
 
-Per sample: ``cam_<i>.png`` (a row per camera: original / masked / reconstruction / reconstruction with
-the visible patches pasted in) and ``lidar_bev_<i>.png`` (input points; the masked voxels' true and
-predicted points, full range and zoomed; predicted occupancy of the masked and fake voxels); plus
-``loss_curve.png`` from the run's ``metrics.jsonl``. Samples use the deterministic test pipeline;
-masks are drawn from ``--seed``.
+Pre-training, per sample: ``cam_<i>.png`` (a row per camera: original / masked / reconstruction /
+reconstruction with the visible patches pasted in) and ``lidar_bev_<i>.png`` (input points; the masked voxels'
+true and predicted points, full range and zoomed; predicted occupancy of the masked and fake voxels); masks are
+drawn from ``--seed``.
+
+Detection, per sample: ``det_bev_<i>.png`` (predicted boxes by class over the points, ground truth in black) and
+``det_cam_<i>.png`` (both projected into the six cameras); predictions below ``--score-threshold`` are not drawn.
+
+Both: ``loss_curve.png`` from the run's ``metrics.jsonl``. Samples use the deterministic test pipeline.
 """
 
 from __future__ import annotations
 
-HELP = "write reconstruction pictures (cameras, LiDAR BEV) and the loss curve of a pre-training checkpoint"
+HELP = "write pictures of a checkpoint: reconstructions (pre-training) or boxes (detection), and the loss curve"
 
 
 def add_arguments(parser) -> None:
@@ -20,7 +24,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, help="output folder for the PNGs")
     parser.add_argument("--samples", type=int, default=1, help="how many samples to draw (default 1)")
     parser.add_argument("--first", type=int, default=0, help="index of the first sample (default 0)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the masks")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the masks (pre-training)")
+    parser.add_argument("--score-threshold", type=float, default=0.3,
+                        help="draw predicted boxes with at least this score (detection)")
 
 
 # ---- outputs -> pictures (pure tensor math) -------------------------------------------------------
@@ -110,21 +116,98 @@ def draw_sample(model, cfg, sample, out_dir, name: str, generator) -> list:
     return written
 
 
+def draw_detections(model, cfg, sample, out_dir, name: str, score_threshold: float) -> list:
+    """Detect on one sample and write its BEV and camera pictures; returns the written paths."""
+    from pathlib import Path
+
+    import torch
+
+    from unim2ae import viz, viz_detection
+    from unim2ae.data.batch import collate
+    from unim2ae.data.nuscenes import CAMERAS
+
+    det = model.detect(collate([sample]))[0]
+    grid = cfg.model.lidar.grid
+    (x0, y0, _), (x1, y1, _) = grid.min_xyz, grid.max_xyz
+    out_dir = Path(out_dir)
+    title = f"sample {sample.token[:8]}: {len(sample.boxes)} GT boxes"
+    written = [viz_detection.draw_bev_detections(
+        sample.points, sample.boxes, sample.labels, det.boxes, det.scores, det.labels, out_dir / f"det_bev_{name}.png",
+        xy_range=(x0, y0, x1, y1), score_threshold=score_threshold, title=title)]
+    if sample.images.shape[0]:
+        base = cfg.data.base
+        imgs = torch.stack([torch.from_numpy(viz.denormalize(im, base.mean, base.std)).permute(2, 0, 1)
+                            for im in sample.images])
+        written.append(viz_detection.draw_camera_detections(
+            imgs, sample.lidar2img, sample.boxes, sample.labels, out_dir / f"det_cam_{name}.png", list(CAMERAS),
+            pred_boxes=det.boxes, pred_scores=det.scores, pred_labels=det.labels, score_threshold=score_threshold,
+            title=title))
+    return written
+
+
+def run_detection(args, ck) -> int:
+    import dataclasses
+
+    from unim2ae.config import ConfigError
+    from unim2ae.data.errors import DataError
+    from unim2ae.downstream import run_config as frc
+    from unim2ae.train.checkpoint import CheckpointError, load_weights
+
+    try:
+        cfg = frc.loads(ck.config_yaml, f"{ck.path}/config.yaml")
+        src = cfg.source
+        src = dataclasses.replace(src, root=args.data or src.root, version=args.version or src.version,
+                                  split=src.split if args.split is None else args.split)
+        # the camera pictures need the images even when the detector reads none
+        cfg = dataclasses.replace(cfg, source=src, data=dataclasses.replace(cfg.data, load_images=True))
+        dataset = frc.build_dataset(cfg, train=False)
+        model = frc.build_model(cfg)
+        load_weights(model, ck.weights, ck.path)
+    except (ConfigError, CheckpointError, DataError, KeyError, ValueError) as e:
+        print(f"visualize: {e}")
+        return 2
+    model.eval()
+    written = []
+    for i in range(args.first, min(len(dataset), args.first + args.samples)):
+        written += draw_detections(model, cfg, dataset[i], args.out, str(i), args.score_threshold)
+    return _finish(args, ck, written, "detection fine-tuning loss")
+
+
+def _finish(args, ck, written: list, what: str) -> int:
+    from pathlib import Path
+
+    from unim2ae import viz
+    from unim2ae.train.logging import METRICS
+
+    metrics = ck.path.parent.parent / METRICS
+    if metrics.is_file():
+        try:
+            written.append(viz.plot_loss_curve(metrics, Path(args.out) / "loss_curve.png",
+                                               title=f"{ck.path.parent.parent.name}: {what}"))
+        except ValueError as e:  # no finite loss logged yet
+            print(f"visualize: no loss curve: {e}")
+    for p in written:
+        print(f"wrote {p}")
+    return 0
+
+
 def run(args) -> int:
     import dataclasses
     from pathlib import Path
 
     import torch
+    import yaml
 
-    from unim2ae import viz
     from unim2ae.config import ConfigError
     from unim2ae.data.errors import DataError
     from unim2ae.train import run_config as rc
     from unim2ae.train.checkpoint import CheckpointError, load_checkpoint, load_weights
-    from unim2ae.train.logging import METRICS
 
     try:
         ck = load_checkpoint(args.checkpoint, with_state=False)
+        meta = yaml.safe_load(ck.config_yaml)
+        if isinstance(meta, dict) and meta.get("task") == "detection":
+            return run_detection(args, ck)
         cfg = rc.loads(ck.config_yaml, f"{ck.path}/config.yaml")
         src = cfg.source
         src = dataclasses.replace(src, root=args.data or src.root, version=args.version or src.version,
@@ -133,7 +216,7 @@ def run(args) -> int:
         dataset = rc.build_dataset(cfg, train=False)
         model = rc.build_model(cfg)
         load_weights(model, ck.weights, ck.path)
-    except (ConfigError, CheckpointError, DataError, KeyError, ValueError) as e:
+    except (ConfigError, CheckpointError, DataError, KeyError, ValueError, yaml.YAMLError) as e:
         print(f"visualize: {e}")
         return 2
     model.eval()
@@ -143,13 +226,4 @@ def run(args) -> int:
     last = min(len(dataset), args.first + args.samples)
     for i in range(args.first, last):
         written += draw_sample(model, cfg, dataset[i], out, str(i), generator)
-    metrics = ck.path.parent.parent / METRICS
-    if metrics.is_file():
-        try:
-            written.append(viz.plot_loss_curve(metrics, out / "loss_curve.png",
-                                               title=f"{ck.path.parent.parent.name}: pre-training loss"))
-        except ValueError as e:  # no finite loss logged yet
-            print(f"visualize: no loss curve: {e}")
-    for p in written:
-        print(f"wrote {p}")
-    return 0
+    return _finish(args, ck, written, "pre-training loss")

@@ -2,7 +2,8 @@
 
 ``RUN_DIR/config.yaml`` is this dataclass (it carries ``task: detection``, which tells fine-tuning checkpoints
 from pre-training ones); ``unim2ae finetune --resume RUN_DIR`` rebuilds the run from it alone. Resolution order
-(:func:`resolve`): the named preset (model + data + train) -> ``--epochs/--steps/--batch-size`` -> dotted overrides.
+(:func:`resolve`): the named preset (model + data + train) -> the image pipeline adapted to the dataroot's image
+width (as pre-training) -> ``--label-fraction/--epochs/--steps/--batch-size`` -> dotted overrides.
 
 Presets (:data:`unim2ae.config.PRESETS`):
 - ``paper``: TransFusion-L-SST as ``sstv2.yaml`` (official-downstream §3-§4, §8): AdamW lr 1e-4, wd 0.01, betas
@@ -21,6 +22,7 @@ from typing import Literal
 import yaml
 
 from unim2ae.config import ConfigError, apply_overrides, check_preset, from_dict, preset_of, to_dict
+from unim2ae.data.config import REFERENCE_IMAGE_WIDTH
 from unim2ae.data.detection.config import DetectionDataConfig
 from unim2ae.downstream.detection.model import DetectorConfig
 from unim2ae.train.config import TrainConfig, with_length
@@ -87,6 +89,7 @@ def resolve(
     *,
     init: str = "",
     gt_database: str = "",
+    source_width: int | None = None,
     label_fraction: float | None = None,
     epochs: int | None = None,
     steps: int | None = None,
@@ -94,6 +97,9 @@ def resolve(
     overrides: list[str] = (),
 ) -> FinetuneRunConfig:
     cfg = dataclasses.replace(run_preset(preset), source=source, init=init, gt_database=gt_database)
+    if source_width is not None and source_width != REFERENCE_IMAGE_WIDTH:  # presets assume 1600-px images
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, base=cfg.data.base.for_source_width(
+            source_width)))
     if label_fraction is not None:
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, label_fraction=label_fraction))
     train = with_length(cfg.train, epochs=epochs, steps=steps)

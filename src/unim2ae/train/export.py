@@ -81,8 +81,11 @@ def read_manifest(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise ExportError(f"{path}: no such export file")
-    with safetensors.safe_open(str(path), framework="pt") as f:
-        meta = f.metadata() or {}
+    try:
+        with safetensors.safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+    except (safetensors.SafetensorError, OSError) as e:
+        raise ExportError(f"{path}: not a readable safetensors file ({e})") from e
     if meta.get("format") != FORMAT or META_KEY not in meta:
         raise ExportError(f"{path}: not a unim2ae export (format {meta.get('format')!r})")
     return json.loads(meta[META_KEY])
