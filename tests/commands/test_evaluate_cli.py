@@ -70,7 +70,7 @@ def test_bad_input_exits_non_zero_with_the_reason(gt_results, real_frame, tmp_pa
     assert "cannot read the results JSON" in capsys.readouterr().out
 
 
-def test_arguments_need_results_and_exactly_one_of_split_or_scenes(real_frame, tmp_path, capsys):
+def test_arguments_need_results_or_a_checkpoint_and_exactly_one_of_split_or_scenes(real_frame, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["evaluate", "--data", str(real_frame), "--split", "mini_train", "--out", str(tmp_path)])
     with pytest.raises(SystemExit):
@@ -80,7 +80,12 @@ def test_arguments_need_results_and_exactly_one_of_split_or_scenes(real_frame, t
     capsys.readouterr()
     with pytest.raises(SystemExit):
         main(["evaluate", "--help"])
-    assert "checkpoint is not supported yet" in " ".join(capsys.readouterr().out.split())
+    with pytest.raises(SystemExit):  # --results and --checkpoint are alternatives
+        main([*_args(tmp_path / "r.json", real_frame, tmp_path, "--split", "mini_train"), "--checkpoint", "x"])
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--help"])
+    assert "--checkpoint" in capsys.readouterr().out
 
 
 @pytest.mark.slow
