@@ -46,9 +46,11 @@ class DetectionLossWeights:
 def detection_lidar_paper() -> LidarConfig:
     """The official fine-tuning LiDAR encoder (``sstv2.yaml``, §3.1-§3.4): dynamic pillars 0.15 x 0.15 x 8 m over
     +-54 m (720 x 720 x 1), DynamicVFE 5 -> 64 -> 128, SST v2 8 blocks of d 128, 8 heads, FFN 256, windows
-    16 x 16 shifted by 8. The pre-training fields (masking, decoder, heads) are unused by the detector."""
+    16 x 16 shifted by 8, at most 250 voxels per window in training and 256 in eval (the official ``drop_info``; a
+    16 x 16 pillar window holds 256). The pre-training fields (masking, decoder, heads) are unused by the detector."""
     return dataclasses.replace(
-        LidarConfig.paper(), point_cloud_range=(-54.0, -54.0, -5.0, 54.0, 54.0, 3.0), voxel_size=(0.15, 0.15, 8.0)
+        LidarConfig.paper(), point_cloud_range=(-54.0, -54.0, -5.0, 54.0, 54.0, 3.0), voxel_size=(0.15, 0.15, 8.0),
+        max_window_tokens=(250, 256),
     )
 
 

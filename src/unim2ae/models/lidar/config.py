@@ -40,6 +40,9 @@ class LidarConfig:
     window_shape: tuple[int, int, int] = (16, 16, 1)
     window_shift: tuple[int, int, int] = (8, 8, 0)
     buckets: tuple[int, ...] = DEFAULT_BUCKETS  # SST's padding levels (unim2ae.ops.window_attention)
+    # at most this many voxels per window (shift 0, then shift 1 on the survivors), a random subset, in
+    # training / in eval; 0 = keep every voxel (pre-training). Official fine-tuning drop_info: 250 / 256.
+    max_window_tokens: tuple[int, int] = (0, 0)
     pos_temperature: float = 10000.0
     # heads
     num_chamfer_points: int = 10

@@ -19,6 +19,34 @@ from unim2ae.models.lidar.masking import VoxelMasking, build_masking
 from unim2ae.models.lidar.sst import SSTEncoder
 from unim2ae.models.lidar.vfe import DynamicVFE
 from unim2ae.ops.voxelize import Voxelization, crop_to_grid, voxelize
+from unim2ae.ops.window_attention import window_ids
+
+
+def rank_in_group(group: torch.Tensor, priority: torch.Tensor) -> torch.Tensor:
+    """Rank of each row inside its group, by ascending ``priority``. ``group (L,)`` int64, ``priority (L,)`` ->
+    ``(L,)`` int64 in ``[0, group size)``."""
+    order = torch.argsort(priority)
+    order = order[torch.argsort(group[order], stable=True)]
+    sorted_group = group[order]
+    start = torch.searchsorted(sorted_group, sorted_group, right=False)  # first row of each group
+    rank = torch.empty_like(order)
+    rank[order] = torch.arange(order.numel(), device=group.device) - start
+    return rank
+
+
+def cap_window_tokens(coords_bzyx: torch.Tensor, cfg: LidarConfig, limit: int,
+                      generator: torch.Generator | None = None) -> torch.Tensor:
+    """Keep at most ``limit`` voxels per window, a random subset: first on the shift-0 windows, then on the
+    shifted windows of the survivors (official SST ``drop_info``, whose last level caps windows of >= 200
+    voxels). ``coords_bzyx (V, 4)`` -> kept rows ``(V_kept,)`` int64, in their input order."""
+    keep = torch.arange(coords_bzyx.shape[0], device=coords_bzyx.device)
+    grid_zyx = tuple(cfg.grid.grid_size)[::-1]
+    for shift in ((0, 0, 0), cfg.window_shift):
+        ids = window_ids(coords_bzyx[keep], tuple(cfg.window_shape)[::-1], tuple(shift)[::-1], grid_zyx)
+        gen_device = generator.device if generator is not None else coords_bzyx.device
+        priority = torch.rand(keep.numel(), generator=generator, device=gen_device).to(coords_bzyx.device)
+        keep = keep[rank_in_group(ids, priority) < limit]
+    return keep
 
 
 @dataclass(frozen=True)
@@ -48,7 +76,7 @@ class LidarTokens:
     """SST encoder output.
 
     Attributes:
-        feats: ``(V_u, C)`` encoder tokens, one per kept voxel (all real voxels when unmasked).
+        feats: ``(V_u, C)`` encoder tokens, one per kept voxel (all real voxels when unmasked and uncapped).
         coords_bzyx: ``(V_u, 4)`` int64 their voxels.
         voxels: the points and real voxels they come from.
         masking: the masking applied (None: every real voxel was encoded). When masked, the rows of
@@ -91,11 +119,19 @@ class LidarEncoder(nn.Module):
         return build_masking(voxels.coords_bzyx, self.grid, voxels.batch_size, cfg.mask_ratio, cfg.fake_ratio,
                              cfg.mask_mode, generator)
 
-    def forward(self, voxels: LidarVoxels, masking: VoxelMasking | None = None) -> LidarTokens:
-        """VFE over every point, then the SST encoder over the visible voxels (all of them without ``masking``)."""
+    def forward(self, voxels: LidarVoxels, masking: VoxelMasking | None = None,
+                generator: torch.Generator | None = None) -> LidarTokens:
+        """VFE over every point, then the SST encoder over the visible voxels (all of them without ``masking``).
+
+        With ``cfg.max_window_tokens`` set (fine-tuning), an unmasked set keeps at most that many voxels per
+        window (the training or the eval limit by ``self.training``; ``generator`` draws the subset)."""
         voxel_feats, _ = self.vfe(voxels.points, voxels.voxelization)
         if masking is None:
             coords = voxels.coords_bzyx
+            limit = self.cfg.max_window_tokens[0 if self.training else 1]
+            if limit > 0:
+                kept = cap_window_tokens(coords, self.cfg, limit, generator)
+                voxel_feats, coords = voxel_feats.index_select(0, kept), coords[kept]
         else:
             vis = masking.visible_index
             voxel_feats, coords = voxel_feats.index_select(0, vis), masking.coords_bzyx[vis]
