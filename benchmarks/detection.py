@@ -106,7 +106,10 @@ def main() -> int:
     print(f"step_peak_growth_mib: {(peak_kib - base_kib) / 1024:.0f}")
     print(f"process_peak_rss_mib: {peak_kib / 1024:.0f}")
 
-    # the target ops at the paper's sizes (200 queries, 60 GT)
+    # the target ops at the paper's sizes (200 queries, 60 GT), on one thread: these ops are small, and two
+    # threads on a shared CPU spend most of their time waking each other (27x slower measured here)
+    torch.set_num_threads(1)
+    print("target ops: 1 thread, 200 queries x 60 GT")
     q, gt = scene(60, 200, spread=50.0)
     compare("iou", q, gt, "cpu", args.repeats)
     g = torch.Generator().manual_seed(2)
