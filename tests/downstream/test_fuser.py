@@ -1,13 +1,12 @@
-"""The fusion detectors' fusers: ConvFuser channel order and shapes; MMIMFuser shapes, the official parameter
-count of its own layers, gradients, and that its MMIM is the pre-training module (export keys load by name)."""
+"""The fusion detectors' fusers: ConvFuser channel order and shapes; the MMIM path (volume deblocks -> the
+pre-training MMIM -> deblock_fusion): shapes, gradients and the official parameter counts."""
 
 from __future__ import annotations
 
-import dataclasses
-
+import pytest
 import torch
 
-from unim2ae.downstream.fuser import ConvFuser, MMIMFuser
+from unim2ae.downstream.fuser import ConvFuser, DeblockFusion, VolumeDeblock
 from unim2ae.models.fusion.config import FusionConfig
 from unim2ae.models.fusion.mmim import MMIM
 
@@ -25,21 +24,24 @@ def test_conv_fuser_concatenates_camera_first():
     assert sum(p.numel() for p in ConvFuser(80, 128, 128).parameters()) == 208 * 128 * 9 + 2 * 128
 
 
-def test_mmim_fuser_shapes_gradients_and_official_counts():
+def test_mmim_path_shapes_gradients_and_official_counts():
     torch.manual_seed(0)
-    fusion = dataclasses.replace(FusionConfig.tiny(), mmim=True)
-    f = MMIMFuser(fusion, lidar_channels=8, camera_channels=6, out_channels=8, volume_z=2)
+    fusion = FusionConfig.tiny()
+    C = fusion.volume_dim
+    deblock_l, deblock_c = VolumeDeblock(8, C, fusion.norm_groups), VolumeDeblock(6, C, fusion.norm_groups)
+    mmim, fuse = MMIM(fusion, 2), DeblockFusion(C, 1, 8)
     lid, cam = torch.randn(2, 8, 8, 6, 2, requires_grad=True), torch.randn(2, 6, 8, 6, 2, requires_grad=True)
-    out = f(lid, cam)
+    vl, vc = deblock_l(lid), deblock_c(cam)
+    assert vl.shape == (2, C, 4, 3, 1)
+    out = fuse(*mmim([vl, vc]))
     assert out.shape == (2, 8, 8, 6)
     out.square().mean().backward()
     assert lid.grad.abs().sum() > 0 and cam.grad.abs().sum() > 0
     # the official numbers (§6): deblocks Conv3d 128/80 -> 192 + GN; deblock_fusion 384 -> 192 -> 192 -> 128
-    paper = MMIMFuser(FusionConfig.paper(), 128, 80, 128, volume_z=2)
-    own = {name: sum(p.numel() for p in m.parameters()) for name, m in paper.named_children()}
-    assert own["deblock_lidar"] == 128 * 192 * 27 + 2 * 192
-    assert own["deblock_camera"] == 80 * 192 * 27 + 2 * 192
-    assert own["deblock_fusion"] == (384 * 192 + 2 * 192) + (192 * 192 * 4 + 2 * 192) + (192 * 128 + 2 * 128)
-    # its MMIM is the pre-training module: the same parameter names and shapes as UniM2AE.mmim
-    ref = MMIM(FusionConfig.paper(), 2).state_dict()
-    assert {k: v.shape for k, v in paper.mmim.state_dict().items()} == {k: v.shape for k, v in ref.items()}
+    count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
+    assert count(VolumeDeblock(128, 192, 16)) == 128 * 192 * 27 + 2 * 192
+    assert count(VolumeDeblock(80, 192, 16)) == 80 * 192 * 27 + 2 * 192
+    fusion_want = (384 * 192 + 2 * 192) + (192 * 192 * 4 + 2 * 192) + (192 * 128 + 2 * 128)
+    assert count(DeblockFusion(192, 1, 128)) == fusion_want
+    with pytest.raises(ValueError, match="one shape"):
+        fuse(vl, vc[..., :0])
