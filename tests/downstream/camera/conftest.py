@@ -50,12 +50,14 @@ class AugFrame:
         p = np.linalg.solve(self.lidar2cam[k], np.append(p_cam, 1.0))
         return (self.lidar_aug @ p)[:3]
 
-    def lidar_to_pixel(self, k: int, p_aug: np.ndarray) -> tuple[np.ndarray, float]:
-        """The inverse chain: ``(u, v)`` on the augmented image and the camera depth of an augmented point."""
-        p = np.linalg.solve(self.lidar_aug, np.append(p_aug, 1.0))
+    def lidar_to_pixels(self, k: int, p_aug: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The inverse chain for ``(P, 3)`` augmented points: ``(P, 2)`` pixels on the augmented image and ``(P,)``
+        camera depths (undo the LiDAR aug, raw calibration, divide by depth, image aug)."""
+        p = np.linalg.solve(self.lidar_aug, np.c_[p_aug, np.ones(len(p_aug))].T)  # (4, P)
         pc = (self.lidar2cam[k] @ p)[:3]
         uv = (self.cam2img[k] @ pc)[:2] / pc[2]
-        return (self.img_aug[k] @ np.array([uv[0], uv[1], 0.0, 1.0]))[:2], float(pc[2])
+        uv_aug = self.img_aug[k] @ np.r_[uv, np.zeros((1, uv.shape[1])), np.ones((1, uv.shape[1]))]
+        return uv_aug[:2].T, pc[2]
 
 
 @pytest.fixture(scope="session")
