@@ -30,11 +30,11 @@ from unim2ae.data.detection.dataset import DetectionDataset
 from unim2ae.data.nuscenes import NuScenesIndex
 from unim2ae.downstream.bev import tokens_to_bev
 from unim2ae.downstream.detection.assigner import hungarian_assign
-from unim2ae.downstream.detection.model import DetectorConfig, TransFusionL
+from unim2ae.downstream.detection.model import DetectorConfig, Detector
 from unim2ae.downstream.run_config import run_preset
 
 
-def step(model: TransFusionL, opt, batch, measure) -> None:
+def step(model: Detector, opt, batch, measure) -> None:
     opt.zero_grad(set_to_none=True)
     with measure("voxelize_vfe_sst"):
         tokens = model.lidar.encode(batch.points, batch.batch_idx, batch.batch_size)
@@ -66,7 +66,7 @@ def main() -> int:
     data = dataclasses.replace(run.data, gt_paste_stop_epoch=-1)
     index = NuScenesIndex.build(args.dataroot, "v1.0-mini", cache_dir=Path("/tmp") / f"unim2ae_bench_{os.getuid()}")
     batch = collate([DetectionDataset(index, data, cfg.lidar.grid, train=True, seed=0)[0]])
-    model = TransFusionL(cfg).train()
+    model = Detector(cfg).train()
     t = run.train
     opt = torch.optim.AdamW(model.parameters(), lr=t.lr, betas=t.betas, weight_decay=t.weight_decay)
     for p_ in model.parameters():  # optimizer state exists before the measured step

@@ -137,11 +137,11 @@ def build_model(cfg: FinetuneRunConfig):
     """A freshly initialised detector (seeded by ``train.seed``); ``cfg.init`` is applied by the caller."""
     import torch
 
-    from unim2ae.downstream.detection.model import TransFusionL
+    from unim2ae.downstream.detection.model import Detector
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.train.seed)
-        return TransFusionL(cfg.model)
+        return Detector(cfg.model)
 
 
 def keyframes_of(cfg: FinetuneRunConfig, split: str | None = None, index=None):

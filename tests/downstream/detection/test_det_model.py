@@ -14,7 +14,7 @@ from unim2ae.data.detection.config import DetectionDataConfig
 from unim2ae.data.detection.dataset import DetectionDataset
 from unim2ae.downstream.detection.evaluate import evaluate_results
 from unim2ae.downstream.detection.inference import predict, write_predictions
-from unim2ae.downstream.detection.model import DETECTION_LOSS_NAMES, DetectorConfig, TransFusionL
+from unim2ae.downstream.detection.model import DETECTION_LOSS_NAMES, DetectorConfig, Detector
 from unim2ae.downstream.init import LIDAR_PREFIXES, InitError, load_pretrained
 from unim2ae.models.unim2ae import UniM2AE
 from unim2ae.presets import tiny
@@ -35,7 +35,7 @@ def _batch(index, train: bool):
 def test_tiny_detector_terms_and_every_parameter_gets_a_gradient(ft_synth_index):
     torch.manual_seed(0)
     _, batch = _batch(ft_synth_index, train=True)
-    model = TransFusionL(DetectorConfig.tiny())
+    model = Detector(DetectorConfig.tiny())
     out = model(batch)
     assert tuple(out.terms) == DETECTION_LOSS_NAMES
     torch.testing.assert_close(out.loss, sum(out.terms.values()))
@@ -50,7 +50,7 @@ def test_tiny_detector_terms_and_every_parameter_gets_a_gradient(ft_synth_index)
 
 
 def test_paper_detector_has_the_official_parameter_counts():
-    model = TransFusionL(DetectorConfig.paper())
+    model = Detector(DetectorConfig.paper())
     counts = model.parameter_counts()
     sst_layer = (3 * 128 * 128 + 3 * 128) + (128 * 128 + 128) + (128 * 256 + 256 + 256 * 128 + 128) + 2 * 256
     want = {
@@ -72,7 +72,7 @@ def test_pretraining_export_moves_exactly_the_vfe_and_sst_encoder(tmp_path):
             p.add_(torch.randn_like(p))
     path = tmp_path / "encoders.safetensors"
     export_parts(pre, parts_of(pre), path)
-    det = TransFusionL(DetectorConfig.tiny())  # another grid (128 x 128 pillars of 0.4 m) and the same widths
+    det = Detector(DetectorConfig.tiny())  # another grid (128 x 128 pillars of 0.4 m) and the same widths
     before = {k: v.clone() for k, v in det.state_dict().items()}
     report = load_pretrained(det, path)
     lidar_keys = {k for k in before if k.startswith(LIDAR_PREFIXES)}
@@ -88,13 +88,13 @@ def test_pretraining_export_moves_exactly_the_vfe_and_sst_encoder(tmp_path):
     # a detector of another width does not fit: a clear error naming a tensor
     wide = DetectorConfig.paper()
     with pytest.raises(InitError, match="do not fit"):
-        load_pretrained(TransFusionL(dataclasses.replace(wide, lidar=dataclasses.replace(
+        load_pretrained(Detector(dataclasses.replace(wide, lidar=dataclasses.replace(
             wide.lidar, point_cloud_range=(-9.6, -9.6, -5.0, 9.6, 9.6, 3.0)))), path)
     # an export without LiDAR parts
     cam_only = tmp_path / "camera.safetensors"
     export_parts(pre, {"camera_swin": TRANSFER_PARTS["camera_swin"]}, cam_only)
     with pytest.raises(InitError, match="holds none"):
-        load_pretrained(TransFusionL(DetectorConfig.tiny()), cam_only)
+        load_pretrained(Detector(DetectorConfig.tiny()), cam_only)
     with pytest.raises(InitError, match="no such"):
         load_pretrained(det, tmp_path / "missing.safetensors")
 
@@ -107,7 +107,7 @@ def test_tiny_detector_overfits_one_synthetic_scene(ft_synth_root, ft_synth_inde
     ds, batch = _batch(ft_synth_index, train=False)
     keyframes = ft_synth_index.keyframes
     scene = [keyframes[0].scene_name]
-    model = TransFusionL(DetectorConfig.tiny())
+    model = Detector(DetectorConfig.tiny())
 
     def m_ap(tag: str) -> float:
         write_predictions(tmp_path / f"{tag}.json", keyframes, predict(model, ds))

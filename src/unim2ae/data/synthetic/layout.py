@@ -11,6 +11,9 @@ from dataclasses import dataclass
 import numpy as np
 
 LAYOUTS = ("intersection", "curved", "straight")
+MAX_EGO_SPEED = 8.0  # m/s; the ego speed is drawn from U(4, MAX_EGO_SPEED)
+ROAD_MARGIN = 110.0  # metres of road before and after the ego's travel
+CROSS_HALF = 100.0  # half length of the crossing street of an intersection
 
 
 class Polyline:
@@ -118,11 +121,11 @@ def _street(rng: np.random.Generator, line: Polyline) -> Street:
     )
 
 
-def make_layout(rng: np.random.Generator, kind: str, duration: float, margin: float = 110.0) -> Layout:
+def make_layout(rng: np.random.Generator, kind: str, duration: float, margin: float = ROAD_MARGIN) -> Layout:
     """Streets around an ego that drives for ``duration`` seconds, with ``margin`` metres of road each way."""
     if kind not in LAYOUTS:
         raise ValueError(f"unknown layout {kind!r}; expected one of {LAYOUTS}")
-    ego_speed = float(rng.uniform(4.0, 8.0))
+    ego_speed = float(rng.uniform(4.0, MAX_EGO_SPEED))
     ego_travel = ego_speed * duration
     length = ego_travel + 2 * margin
     heading0 = float(rng.uniform(-np.pi, np.pi))
@@ -140,7 +143,7 @@ def make_layout(rng: np.random.Generator, kind: str, duration: float, margin: fl
     if kind == "intersection":
         crossing_s = ego_s0 + ego_travel * float(rng.uniform(0.35, 0.65))
         x, y, h = route.pose(crossing_s)
-        half = 100.0
+        half = CROSS_HALF
         hc = float(h) + np.pi / 2
         a = np.array([x, y]) - half * np.array([np.cos(hc), np.sin(hc)])
         pts = a + np.arange(0, 2 * half + 0.5, 1.0)[:, None] * np.array([np.cos(hc), np.sin(hc)])

@@ -1,13 +1,16 @@
 """Map layers of a scene (global-frame polygons and polylines) and their rasterisation.
 
-Stored per location in ``OUT/maps/unim2ae_synthetic/<location>.json``::
+They are stored as the devkit's map expansion of the scene's location,
+``OUT/maps/expansion/<location>.json`` (see :mod:`unim2ae.data.synthetic.expansion`), which
+``NuScenesMap`` reads. ``load_map_layers`` reads the same file back into plain coordinates::
 
-    {"location": ..., "layers": {"drivable_area": [polygon, ...], ..., "lane_divider": [polyline, ...]}}
+    {"drivable_area": [polygon, ...], ..., "lane_divider": [polyline, ...]}
 
 A polygon is a list of rings ``[[x, y], ...]`` (the first ring is the exterior, the others are holes);
-a polyline is a list of points. ``rasterize_layers`` turns them into a BEV raster around any pose.
-The devkit's semantic-prior PNG (``maps/<token>.png``, 0.1 m/pixel, drivable area and walkways) is
-written from the same polygons.
+a polyline is a list of points. ``rasterize_layers`` turns them into a BEV raster around any pose (its
+own rule: a cell belongs to a polygon when its centre does; independent of the devkit's drawing).
+The devkit's semantic-prior PNG (``maps/<token>.png``, 0.1 m/pixel, drivable area and walkways) of
+a location is written from the same polygons.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from unim2ae.data.synthetic.layout import Layout, Street
 POLYGON_LAYERS = ("drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area")
 LINE_LAYERS = ("road_divider", "lane_divider")
 MAP_LAYERS = POLYGON_LAYERS + LINE_LAYERS
-MAP_DIR = "unim2ae_synthetic"
+EXPANSION_DIR = "expansion"
 PRIOR_RESOLUTION = 0.1  # metres per pixel of the devkit semantic-prior PNG (its default)
 
 
@@ -58,8 +61,9 @@ class SceneMap:
     edge_lines: list[LineString]  # solid white lines at parking strips
     stripes: list[Polygon]  # zebra bars of the crosswalks
     stall_lines: list[LineString]
-    crosswalks: list[Crosswalk]
-    carparks: list[Carpark]
+    crosswalks: list[Crosswalk]  # ``polygons["ped_crossing"][k]`` is ``crosswalks[k]``
+    carparks: list[Carpark]  # ``polygons["carpark_area"][k]`` is ``carparks[k]``
+    stop_crossing: list[int]  # ``polygons["stop_line"][k]`` stops before crosswalk ``stop_crossing[k]``
 
 
 def quad_along(street: Street, s0: float, s1: float, d0: float, d1: float, step: float = 1.0) -> Polygon:
@@ -149,8 +153,8 @@ def build_map(layout: Layout, rng: np.random.Generator) -> SceneMap:
         st = streets[c.street]
         for d in np.arange(-st.edge(-1) + 0.3, st.edge(1) - 0.6, 1.0):
             stripes.append(quad_along(st, c.s - c.width / 2, c.s + c.width / 2, d, d + 0.5, step=c.width))
-    stops = []
-    for c in crosswalks:
+    stops, stop_crossing = [], []
+    for ci, c in enumerate(crosswalks):
         st = streets[c.street]
         others = unary_union([r for i, r in enumerate(roads) if i != c.street]) if len(roads) > 1 else None
         for s0, s1, d0, d1 in (
@@ -161,6 +165,7 @@ def build_map(layout: Layout, rng: np.random.Generator) -> SceneMap:
             if others is not None and others.intersects(poly.centroid):
                 continue
             stops.append(poly)
+            stop_crossing.append(ci)
 
     def clipped(street_i: int, d: float) -> list[LineString]:
         line = LineString(streets[street_i].line.offset(d))
@@ -205,39 +210,58 @@ def build_map(layout: Layout, rng: np.random.Generator) -> SceneMap:
         stall_lines=stall_lines,
         crosswalks=crosswalks,
         carparks=carparks,
+        stop_crossing=stop_crossing,
     )
 
 
-def _round(a) -> list:
-    return [[round(float(x), 3), round(float(y), 3)] for x, y in np.asarray(a)[:, :2]]
-
-
-def map_json(scene_map: SceneMap, location: str) -> dict:
-    """The JSON document of ``OUT/maps/unim2ae_synthetic/<location>.json``."""
+def scene_layers(scene_map: SceneMap) -> dict:
+    """The ``layers`` dict (plain coordinates, as :func:`load_map_layers` returns) of one scene's map."""
     layers: dict[str, list] = {}
     for name in POLYGON_LAYERS:
         layers[name] = [
-            [_round(p.exterior.coords)] + [_round(r.coords) for r in p.interiors] for p in scene_map.polygons[name]
+            [np.asarray(p.exterior.coords)[:, :2].tolist()]
+            + [np.asarray(r.coords)[:, :2].tolist() for r in p.interiors]
+            for p in scene_map.polygons[name]
         ]
     for name in LINE_LAYERS:
-        layers[name] = [_round(line.coords) for line in scene_map.lines[name]]
-    return {"location": location, "frame": "global", "units": "m", "layers": layers}
+        layers[name] = [np.asarray(line.coords)[:, :2].tolist() for line in scene_map.lines[name]]
+    return layers
 
 
 def map_json_path(dataroot: Path, location: str) -> Path:
-    return Path(dataroot) / "maps" / MAP_DIR / f"{location}.json"
+    """``dataroot/maps/expansion/<location>.json`` (where the devkit's ``NuScenesMap`` looks)."""
+    return Path(dataroot) / "maps" / EXPANSION_DIR / f"{location}.json"
 
 
 def load_map_layers(dataroot: Path, location: str) -> dict:
-    """The ``layers`` dict of a location; a clear error names the file when it is missing or malformed."""
+    """The ``layers`` dict of a location, read from its map expansion (global metres).
+
+    A clear error names the file when it is missing or lacks a layer.
+    """
     path = map_json_path(dataroot, location)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no synthetic map layers for location {location!r}")
+        raise FileNotFoundError(f"{path}: no map expansion for location {location!r}")
     doc = json.loads(path.read_text())
-    missing = [n for n in MAP_LAYERS if n not in doc.get("layers", {})]
+    missing = [n for n in (*MAP_LAYERS, "node", "line", "polygon") if n not in doc]
     if missing:
         raise ValueError(f"{path}: map layers {missing} are missing")
-    return doc["layers"]
+    xy = {n["token"]: [n["x"], n["y"]] for n in doc["node"]}
+    polygons = {p["token"]: p for p in doc["polygon"]}
+    lines = {rec["token"]: rec["node_tokens"] for rec in doc["line"]}
+
+    def rings(token: str) -> list:
+        p = polygons[token]
+        return [[xy[t] for t in p["exterior_node_tokens"]]] + [[xy[t] for t in h["node_tokens"]] for h in p["holes"]]
+
+    layers: dict[str, list] = {}
+    for name in POLYGON_LAYERS:
+        if name == "drivable_area":
+            layers[name] = [rings(t) for rec in doc[name] for t in rec["polygon_tokens"]]
+        else:
+            layers[name] = [rings(rec["polygon_token"]) for rec in doc[name]]
+    for name in LINE_LAYERS:
+        layers[name] = [[xy[t] for t in lines[rec["line_token"]]] for rec in doc[name]]
+    return layers
 
 
 def scene_location(dataroot: Path, scene_name: str, version: str = "v1.0-mini") -> str:
@@ -310,8 +334,9 @@ def rasterize_layers(
     return out
 
 
-def semantic_prior_png(scene_map: SceneMap, extent: tuple[float, float]) -> Image.Image:
-    """The devkit ``MapMask`` image: drivable area and walkways = 255, global origin at the bottom left."""
+def semantic_prior_png(scene_maps: list[SceneMap], extent: tuple[float, float]) -> Image.Image:
+    """The devkit ``MapMask`` image of a location (all its scenes): drivable area and walkways = 255,
+    global origin at the bottom left, ``extent`` metres wide and high."""
     w = int(np.ceil(extent[0] / PRIOR_RESOLUTION))
     h = int(np.ceil(extent[1] / PRIOR_RESOLUTION))
     img = Image.new("L", (w, h), 0)
@@ -321,7 +346,8 @@ def semantic_prior_png(scene_map: SceneMap, extent: tuple[float, float]) -> Imag
         p = np.asarray(coords)
         return list(zip((p[:, 0] / PRIOR_RESOLUTION).tolist(), (h - p[:, 1] / PRIOR_RESOLUTION).tolist()))
 
-    for name in ("drivable_area", "walkway"):
-        for poly in scene_map.polygons[name]:
-            draw.polygon(px(poly.exterior.coords), fill=255)
+    for scene_map in scene_maps:
+        for name in ("drivable_area", "walkway"):
+            for poly in scene_map.polygons[name]:
+                draw.polygon(px(poly.exterior.coords), fill=255)
     return img

@@ -3,6 +3,12 @@
 Objects are placed by rejection: every candidate's footprint is checked against everything already
 placed (static structure, parked and moving objects, the ego) at the same instants over the whole
 scene, so nothing ever interpenetrates, moving or not.
+
+Locations: the devkit's ``NuScenesMap`` knows only the four nuScenes maps, so scene ``i`` is at
+``LOCATIONS[i % 4]`` and, inside that city map, in slot ``i // 4``: a square of ``slot_pitch(cfg)``
+metres whose lower-left corner is ``(GLOBAL_MARGIN + slot * pitch, GLOBAL_MARGIN)``. The pitch bounds
+any scene's extent for the configured timeline, so the scenes of one location never overlap and a
+scene still depends only on the seed, its index and the timeline.
 """
 
 from __future__ import annotations
@@ -10,7 +16,15 @@ from __future__ import annotations
 import numpy as np
 
 from unim2ae.data.synthetic.config import SyntheticConfig
-from unim2ae.data.synthetic.layout import LAYOUTS, Layout, make_layout, shift_layout
+from unim2ae.data.synthetic.layout import (
+    CROSS_HALF,
+    LAYOUTS,
+    MAX_EGO_SPEED,
+    ROAD_MARGIN,
+    Layout,
+    make_layout,
+    shift_layout,
+)
 from unim2ae.data.synthetic.maps import build_map
 from unim2ae.data.synthetic.materials import SIDEWALK, TERRAIN, make_palette, paint_ground
 from unim2ae.data.synthetic.objects import CLASS_SPECS, RIDER_HEIGHT, build_parts, sample_size
@@ -21,7 +35,31 @@ from unim2ae.data.synthetic.world import SceneObject, Trajectory, World, pose_at
 
 GROUND_RES = 0.05  # metres per cell of the painted ground
 WORLD_PAD = 45.0  # metres of world beyond the outermost street centre line (buildings live here)
-GLOBAL_MARGIN = 40.0  # the world's lower-left corner in the global frame
+GLOBAL_MARGIN = 40.0  # the lower-left corner of slot 0 in the global frame
+SLOT_GAP = 50.0  # metres between the worlds of neighbouring slots, at least
+# The nuScenes map names, in the devkit's order (``nuscenes.map_expansion.map_api.locations``).
+LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
+
+
+def location_of_scene(index: int) -> str:
+    """The city map of scene ``index``: ``LOCATIONS[index % 4]``."""
+    return LOCATIONS[index % len(LOCATIONS)]
+
+
+def slot_pitch(cfg: SyntheticConfig) -> float:
+    """Side of a scene's slot (m): an upper bound of any world's extent for ``cfg``'s timeline.
+
+    The route is at most ``MAX_EGO_SPEED * duration + 2 * ROAD_MARGIN`` long, a crossing street adds
+    at most ``CROSS_HALF`` metres each way, and the world is padded by ``WORLD_PAD``.
+    """
+    route = MAX_EGO_SPEED * cfg.duration_s + 2 * ROAD_MARGIN
+    return float(np.ceil((route + 2 * CROSS_HALF + 2 * WORLD_PAD + SLOT_GAP) / 50.0) * 50.0)
+
+
+def scene_origin(cfg: SyntheticConfig, index: int) -> tuple[float, float]:
+    """Lower-left corner ``(x, y)`` of scene ``index``'s slot in its location's global frame."""
+    slot = index // len(LOCATIONS)
+    return GLOBAL_MARGIN + slot * slot_pitch(cfg), GLOBAL_MARGIN
 
 
 def scene_layout(cfg: SyntheticConfig, index: int, rng: np.random.Generator) -> tuple[Layout, tuple]:
@@ -30,9 +68,13 @@ def scene_layout(cfg: SyntheticConfig, index: int, rng: np.random.Generator) -> 
     pts = np.concatenate([s.line.xy for s in layout.streets])
     lo = pts.min(0) - WORLD_PAD
     hi = pts.max(0) + WORLD_PAD
-    shift = np.round(GLOBAL_MARGIN - lo, 3)
+    origin = np.array(scene_origin(cfg, index))
+    shift = np.round(origin - lo, 3)
     layout = shift_layout(layout, shift)
-    bounds = (GLOBAL_MARGIN, GLOBAL_MARGIN, float(hi[0] + shift[0]), float(hi[1] + shift[1]))
+    bounds = (float(origin[0]), float(origin[1]), float(hi[0] + shift[0]), float(hi[1] + shift[1]))
+    pitch = slot_pitch(cfg)
+    if bounds[2] - bounds[0] > pitch - SLOT_GAP or bounds[3] - bounds[1] > pitch - SLOT_GAP:
+        raise RuntimeError(f"scene {index}: world {bounds} does not fit its {pitch} m slot")
     return layout, bounds
 
 
@@ -60,8 +102,7 @@ def build_world(cfg: SyntheticConfig, index: int) -> World:
     placer.pedestrians()
     placer.cycles()
     placer.ensure_all_classes()
-    location = f"synthetic-{cfg.seed}-{index:03d}"
-    return World(index, location, layout, scene_map, ground, palette, statics.build(), objects, bounds)
+    return World(index, location_of_scene(index), layout, scene_map, ground, palette, statics.build(), objects, bounds)
 
 
 def _ego_pose(layout: Layout, t):

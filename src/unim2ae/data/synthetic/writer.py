@@ -2,7 +2,8 @@
 
 Per scene: LiDAR sweeps at ``lidar_hz`` with every ``(sweeps_per_keyframe + 1)``-th one a keyframe,
 six camera images per keyframe (cameras fire at their rig time offsets around the keyframe), one
-annotation per object per keyframe. Every pose used for rendering is the rounded pose written to the
+annotation per object per keyframe; per location, once all scenes are built, the map expansion JSON
+and the semantic-prior PNG of all its scenes. Every pose used for rendering is the rounded pose written to the
 tables, so the tables are exactly the truth of the sensor data.
 """
 
@@ -22,9 +23,10 @@ from PIL import Image
 
 from unim2ae.data.synthetic.camera import render
 from unim2ae.data.synthetic.config import SyntheticConfig
+from unim2ae.data.synthetic.expansion import expansion_json
 from unim2ae.data.synthetic.lidar import noise_rng, scan
-from unim2ae.data.synthetic.maps import map_json, map_json_path, semantic_prior_png
-from unim2ae.data.synthetic.placement import build_world
+from unim2ae.data.synthetic.maps import SceneMap, map_json_path, semantic_prior_png
+from unim2ae.data.synthetic.placement import GLOBAL_MARGIN, LOCATIONS, build_world
 from unim2ae.data.synthetic.rig import CAMERAS, LIDAR, SensorSpec
 from unim2ae.data.synthetic.tables import TABLES, fixed_tables, token, visibility_token, write_tables, yaw_quaternion
 from unim2ae.data.synthetic.world import World
@@ -101,8 +103,11 @@ def write_scene(
     index: int,
     tables: dict[str, list[dict]],
     progress: Callable[[str], None] | None = None,
-) -> None:
-    """Simulate scene ``index`` and append its records to ``tables`` (files are written under ``out``)."""
+) -> SceneMapRecord:
+    """Simulate scene ``index`` and append its records to ``tables`` (files are written under ``out``).
+
+    Returns what the location's map needs (written by :func:`write_maps` once every scene is built).
+    """
     seed = cfg.seed
     world = build_world(cfg, index)
     t0_us = scene_start_us(index)
@@ -116,16 +121,6 @@ def write_scene(
             "date_captured": "2020-01-01",
             "location": world.location,
         }
-    )
-    map_token = token(seed, "map", index)
-    map_png = f"maps/{map_token}.png"
-    (out / "maps").mkdir(parents=True, exist_ok=True)
-    semantic_prior_png(world.scene_map, (world.bounds[2], world.bounds[3])).save(out / map_png, format="PNG")
-    mj = map_json_path(out, world.location)
-    mj.parent.mkdir(parents=True, exist_ok=True)
-    mj.write_text(json.dumps(map_json(world.scene_map, world.location), separators=(",", ":")) + "\n")
-    tables["map"].append(
-        {"category": "semantic_prior", "token": map_token, "filename": map_png, "log_tokens": [log_token]}
     )
     size = cfg.camera.image_size
     cs = {s.channel: _calibrated(seed, index, s, size) for s in (*CAMERAS, LIDAR)}
@@ -267,6 +262,47 @@ def write_scene(
             "description": f"synthetic {world.layout.kind} road, {n_obj} objects, seed {seed}",
         }
     )
+    return SceneMapRecord(index, world.location, log_token, world.scene_map, world.bounds)
+
+
+@dataclass(frozen=True)
+class SceneMapRecord:
+    """A written scene's part of its location's map."""
+
+    index: int
+    location: str
+    log_token: str
+    scene_map: SceneMap
+    bounds: tuple[float, float, float, float]
+
+
+def write_maps(out: Path, seed: int, scenes: list[SceneMapRecord], tables: dict[str, list[dict]]) -> None:
+    """Per location (in ``LOCATIONS`` order): the map expansion JSON, the semantic-prior PNG and its
+    ``map`` record (``log_tokens`` = the logs of the location's scenes, as in nuScenes)."""
+    (out / "maps").mkdir(parents=True, exist_ok=True)
+    for location in LOCATIONS:
+        here = [s for s in scenes if s.location == location]
+        if not here:
+            continue
+        edge = (
+            max(s.bounds[2] for s in here) + GLOBAL_MARGIN,
+            max(s.bounds[3] for s in here) + GLOBAL_MARGIN,
+        )
+        map_token = token(seed, "map", location)
+        map_png = f"maps/{map_token}.png"
+        semantic_prior_png([s.scene_map for s in here], edge).save(out / map_png, format="PNG")
+        path = map_json_path(out, location)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        doc = expansion_json(location, [(s.index, s.scene_map) for s in here], edge, seed)
+        path.write_text(json.dumps(doc, separators=(",", ":")) + "\n")
+        tables["map"].append(
+            {
+                "category": "semantic_prior",
+                "token": map_token,
+                "filename": map_png,
+                "log_tokens": [s.log_token for s in here],
+            }
+        )
 
 
 @contextmanager
@@ -310,10 +346,12 @@ def _write_dataset(out: Path, cfg: SyntheticConfig, progress: Callable[[str], No
     out.mkdir(parents=True, exist_ok=True)
     fixed = fixed_tables(cfg.seed)
     tables: dict[str, list[dict]] = {name: fixed.get(name, []) for name in TABLES}
+    written = []
     for i in range(cfg.scenes):
-        write_scene(out, cfg, i, tables, progress)
+        written.append(write_scene(out, cfg, i, tables, progress))
         if progress:
             progress(f"scene {i} done")
+    write_maps(out, cfg.seed, written, tables)
     write_tables(out / cfg.version, tables)
     sd = tables["sample_data"]
     return DatasetSummary(
