@@ -51,10 +51,10 @@ def test_finetune_from_an_export_resume_evaluate_visualize(det_root, encoders, t
     printed = capsys.readouterr().out
     assert "tensors loaded" in printed and "lidar.encoder, lidar.vfe" in printed
     cfg = frc.load(run / "config.yaml")
-    assert cfg.task == "detection" and cfg.preset == "tiny" and cfg.init == str(encoders.resolve())
+    assert cfg.task == "detection" and cfg.preset == "tiny" and cfg.init == (f"encoders={encoders.resolve()}",)
     assert cfg.train.lr_policy == "cyclic" and cfg.train.momentum_policy == "cyclic"
     assert cfg.data.base.resize_lim[0] > frc.run_preset("tiny").data.base.resize_lim[0]  # 352-px images
-    init = json.loads((run / "init.json").read_text())
+    init = json.loads((run / "init.json").read_text())["encoders"]
     assert init["kind"] == "export" and init["missing"] == []
     assert {k.split(".")[0] + "." + k.split(".")[1] for k in init["loaded"]} == {"lidar.vfe", "lidar.encoder"}
     recs = [r for r in read_metrics(run) if "loss" in r]

@@ -3,6 +3,8 @@
     unim2ae finetune --task detection --modalities lidar --data D --version V --split S --preset paper|tiny
                      --init ENCODERS.safetensors|none --out RUN [--gt-database DIR] [--label-fraction F]
                      [--epochs N | --steps N] [--batch-size B] [--a.b=value ...]
+    unim2ae finetune --task detection --modalities both --fuser conv|mmim ... \
+                     --init stage1=RUN_L --init encoders=ENCODERS.safetensors --out RUN   # the two-stage recipe
     torchrun --nproc_per_node=8 -m unim2ae finetune ...            # DDP, as pre-training
 
 The loop is the pre-training one (checkpoints, exact resume, DDP, AMP, NaN guard, JSONL/TensorBoard, progress
@@ -13,7 +15,7 @@ from __future__ import annotations
 
 from unim2ae.commands.pretrain import _is_main, normalize_overrides
 
-HELP = "fine-tune for 3-D detection (TransFusion-L-SST), from a pre-training export or from scratch"
+HELP = "fine-tune for 3-D detection (TransFusion-L-SST, BEVFusion-SST, UniM2AE w/MMIM) from pre-training or scratch"
 ACCEPTS_OVERRIDES = True
 
 
@@ -22,8 +24,10 @@ def add_arguments(parser) -> None:
     from unim2ae.data.detection.fraction import FRACTION_RESIDUES
 
     parser.add_argument("--task", choices=("detection",), default=None, help="the downstream task")
-    parser.add_argument("--modalities", choices=("lidar",), default="lidar",
-                        help="input modalities of the detector (lidar: TransFusion-L-SST / UniM2AE-L)")
+    parser.add_argument("--modalities", choices=("lidar", "both"), default=None,
+                        help="input modalities (default lidar: TransFusion-L-SST / UniM2AE-L; both: camera + LiDAR)")
+    parser.add_argument("--fuser", choices=("conv", "mmim"), default=None,
+                        help="with --modalities both: conv = BEVFusion-SST / UniM2AE (default), mmim = UniM2AE w/MMIM")
     parser.add_argument("--data", help="nuScenes-format dataroot")
     parser.add_argument("--version", default=None, help="table folder (default v1.0-mini)")
     parser.add_argument("--split", default=None,
@@ -31,9 +35,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--preset", choices=tuple(PRESETS), default=None,
                         help="detector + data + schedule preset (default paper): "
                         + "; ".join(f"{k} = {v}" for k, v in PRESETS.items()))
-    parser.add_argument("--init", default=None, metavar="EXPORT|CHECKPOINT|none",
-                        help="pre-trained weights for the LiDAR encoder: an `unim2ae export` file or a pre-training "
-                        "checkpoint/run directory; `none` trains from scratch (required for a new run)")
+    parser.add_argument("--init", action="append", default=None, metavar="[NAME=]PATH|none",
+                        help="weight sources (required for a new run; repeatable): encoders=PATH (or a bare PATH) = an "
+                        "`unim2ae export` file or a pre-training checkpoint/run directory; stage1=RUN = a LiDAR-only "
+                        "detection run (the fusion recipe's second stage); `none` = from scratch")
     parser.add_argument("--gt-database", default=None, metavar="DIR",
                         help="GT database from `unim2ae build-gt-database` (the paper preset pastes objects)")
     parser.add_argument("--label-fraction", type=float, default=None, choices=sorted(FRACTION_RESIDUES),
@@ -65,7 +70,8 @@ def prepare(args):
         run_dir = Path(args.resume)
         if args.out and Path(args.out).resolve() != run_dir.resolve():
             raise ConfigError("--resume RUN_DIR continues RUN_DIR; do not give another --out")
-        for name in ("preset", "version", "split", "batch_size", "init", "label_fraction", "gt_database"):
+        for name in ("preset", "version", "split", "batch_size", "init", "label_fraction", "gt_database",
+                     "modalities", "fuser"):
             if getattr(args, name) is not None:
                 flag = "--" + name.replace("_", "-")
                 raise ConfigError(f"{flag} cannot change on --resume (it is in {run_dir}/config.yaml)")
@@ -86,10 +92,19 @@ def prepare(args):
     run_dir = Path(args.out)
     if latest_checkpoint(run_dir / "checkpoints") is not None:
         raise ConfigError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --out")
-    init = "" if args.init.lower() == "none" else str(Path(args.init).resolve())
+    modalities = args.modalities or "lidar"
+    if args.fuser is not None and modalities != "both":
+        raise ConfigError("--fuser needs --modalities both")
+    if [s.lower() for s in args.init] == ["none"]:
+        init: tuple[str, ...] = ()
+    else:
+        from unim2ae.downstream.init import parse_sources
+
+        init = tuple(f"{k}={Path(v).resolve()}" for k, v in parse_sources(args.init).items())
     source = rc.DataSource(root=str(args.data), version=args.version or "v1.0-mini", split=args.split or "")
     index = rc.open_index(source)
-    cfg = frc.resolve(args.preset or "paper", source, init=init, gt_database=args.gt_database or "",
+    cfg = frc.resolve(args.preset or "paper", source, modalities=modalities, fuser=args.fuser or "conv",
+                      init=init, gt_database=args.gt_database or "",
                       source_width=rc.source_width(index), label_fraction=args.label_fraction, epochs=args.epochs,
                       steps=args.steps, batch_size=args.batch_size, overrides=overrides)
     return cfg, run_dir, False, index
@@ -99,7 +114,7 @@ def run(args) -> int:
     from unim2ae.config import ConfigError
     from unim2ae.data.errors import DataError
     from unim2ae.downstream import run_config as frc
-    from unim2ae.downstream.init import InitError, load_pretrained, report_json
+    from unim2ae.downstream.init import InitError, load_sources, report_json
     from unim2ae.train.checkpoint import CheckpointError, write_atomic
     from unim2ae.train.loop import NonFiniteLossError, pretrain
 
@@ -107,7 +122,8 @@ def run(args) -> int:
         cfg, run_dir, resume, index = prepare(args)
         dataset = frc.build_dataset(cfg, train=True, index=index)
         model = frc.build_model(cfg)
-        report = load_pretrained(model, cfg.init) if (cfg.init and not resume) else None
+        m = cfg.model
+        reports = load_sources(model, cfg.init, m.modalities, m.fuser) if (cfg.init and not resume) else None
     except (ConfigError, DataError, CheckpointError, InitError, KeyError, ValueError) as e:
         print(f"finetune: {e}")
         return 2
@@ -115,14 +131,16 @@ def run(args) -> int:
     if _is_main():
         run_dir.mkdir(parents=True, exist_ok=True)
         write_atomic(run_dir / "config.yaml", text)
-        if report is not None:
-            write_atomic(run_dir / "init.json", report_json(report) + "\n")
-            print(report.summary())
+        if reports is not None:
+            write_atomic(run_dir / "init.json", report_json(reports) + "\n")
+            for report in reports:
+                print(report.summary())
         elif not resume:
             print("finetune: no --init: every parameter starts from its initialisation (scratch)")
         verb = "resuming" if resume else "starting"
-        print(f"finetune: {verb} {run_dir} (task {cfg.task}, preset {cfg.preset}, {len(dataset)} samples per epoch, "
-              f"{sum(p.numel() for p in model.parameters()):,} parameters)")
+        kind = "lidar" if cfg.model.modalities == "lidar" else f"camera + lidar, {cfg.model.fuser} fuser"
+        print(f"finetune: {verb} {run_dir} (task {cfg.task}, {kind}, preset {cfg.preset}, "
+              f"{len(dataset)} samples/epoch, {sum(p.numel() for p in model.parameters()):,} parameters)")
     try:
         result = pretrain(model, dataset, cfg.train, run_dir, config_yaml=text, resume=resume)
     except NonFiniteLossError as e:

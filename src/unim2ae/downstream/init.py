@@ -1,4 +1,14 @@
-"""Initialise a fine-tuning model from pre-training: an export file or a pre-training checkpoint.
+"""Initialise a fine-tuning model from pre-training (an export file or a pre-training checkpoint) and, for the
+two-stage fusion recipe, from a stage-1 LiDAR-only detector.
+
+Sources are named (``--init NAME=PATH``, a bare path meaning ``encoders``):
+
+- ``encoders``: the pre-training encoders — ``lidar.vfe.*`` / ``lidar.encoder.*``, and for the fusion detectors
+  ``camera.*`` (Swin-T) and ``mmim.*`` (the MMIM detector). With a ``stage1`` source as well, only the camera and
+  MMIM tensors come from here (official ``convert_stage2``: every key not under the LiDAR encoder).
+- ``stage1``: a LiDAR-only detection fine-tuning run or checkpoint: every tensor whose name and shape match
+  (LiDAR encoder, attached convs, SECOND/FPN, head); tensors of another shape (the 2-D attached convs against the
+  MMIM detector's 3-D ones) are skipped and reported, as the official ``load_checkpoint(strict=False)`` does.
 
 Parameter names are shared with :class:`~unim2ae.models.unim2ae.UniM2AE` (``lidar.vfe.*``, ``lidar.encoder.*``), so
 loading is a name match — no key renaming. Every tensor of the model under the transferred prefixes is either
@@ -18,6 +28,9 @@ from torch import nn
 
 # what pre-training transfers into the LiDAR-only detector (official convert.py: the VFE and the SST encoder)
 LIDAR_PREFIXES: tuple[str, ...] = ("lidar.vfe.", "lidar.encoder.")
+CAMERA_PREFIXES: tuple[str, ...] = ("camera.",)
+MMIM_PREFIXES: tuple[str, ...] = ("mmim.",)
+SOURCES = ("encoders", "stage1")
 
 
 class InitError(ValueError):
@@ -29,20 +42,24 @@ class InitReport:
     """What :func:`load_pretrained` did. Key tuples are sorted."""
 
     source: str
-    kind: str  # "export" | "pretraining checkpoint"
+    kind: str  # "export" | "pretraining checkpoint" | "stage-1 detector"
     loaded: tuple[str, ...]
     missing: tuple[str, ...]
     unused: tuple[str, ...]
+    skipped: tuple[str, ...] = ()  # same name, another shape (stage 1 only)
+    name: str = "encoders"
 
     def summary(self) -> str:
         def head(keys: tuple[str, ...]) -> str:
             return ", ".join(keys[:6]) + (", …" if len(keys) > 6 else "")
 
-        lines = [f"init from {self.kind} {self.source}: {len(self.loaded)} tensors loaded"]
+        lines = [f"init {self.name} from {self.kind} {self.source}: {len(self.loaded)} tensors loaded"]
         groups = sorted({".".join(k.split(".")[:2]) for k in self.loaded})
         lines.append(f"  loaded: {', '.join(groups)}")
         lines.append(f"  missing ({len(self.missing)}): {head(self.missing) or '-'}")
         lines.append(f"  unused in the source ({len(self.unused)}): {head(self.unused) or '-'}")
+        if self.skipped:
+            lines.append(f"  skipped, another shape ({len(self.skipped)}): {head(self.skipped)}")
         return "\n".join(lines)
 
 
@@ -107,7 +124,84 @@ def load_pretrained(model: nn.Module, path: str | Path, prefixes: tuple[str, ...
     )
 
 
-def report_json(report: InitReport) -> str:
-    """The report as JSON (written to ``RUN_DIR/init.json``)."""
-    return json.dumps({"source": report.source, "kind": report.kind, "loaded": list(report.loaded),
-                       "missing": list(report.missing), "unused": list(report.unused)}, indent=1)
+def read_stage1(path: str | Path) -> dict[str, torch.Tensor]:
+    """The weights of a LiDAR-only detection fine-tuning run or checkpoint (task detection, modalities lidar)."""
+    import yaml
+
+    from unim2ae.train import checkpoint as ckpt
+
+    try:
+        c = ckpt.load_checkpoint(path, with_state=False)
+    except ckpt.CheckpointError as e:
+        raise InitError(f"{path}: {e}") from e
+    config = yaml.safe_load(c.config_yaml) or {}
+    model = config.get("model", {}) if isinstance(config, dict) else {}
+    if not isinstance(config, dict) or config.get("task") != "detection" or model.get("modalities") != "lidar":
+        raise InitError(f"{c.path}: stage1 must be a LiDAR-only detection fine-tuning checkpoint (task detection, "
+                        f"modalities lidar), got task {config.get('task', 'pretrain')!r}")
+    return c.weights
+
+
+def load_stage1(model: nn.Module, path: str | Path) -> InitReport:
+    """Copy every tensor of the stage-1 detector whose name and shape match ``model``; report the rest."""
+    source = read_stage1(path)
+    own = model.state_dict()
+    loaded = {k: v for k, v in source.items() if k in own and tuple(v.shape) == tuple(own[k].shape)}
+    skipped = sorted(k for k in source if k in own and k not in loaded)
+    if not loaded:
+        raise InitError(f"{path}: no tensor of the stage-1 detector fits this model")
+    with torch.no_grad():
+        for k, v in loaded.items():
+            own[k].copy_(v)
+    stage1_parts = tuple(sorted({k.split(".")[0] + "." for k in source}))
+    return InitReport(source=str(path), kind="stage-1 detector", loaded=tuple(sorted(loaded)),
+                      missing=tuple(sorted(k for k in own if k.startswith(stage1_parts) and k not in source)),
+                      unused=tuple(sorted(k for k in source if k not in own)), skipped=tuple(skipped), name="stage1")
+
+
+def parse_sources(specs) -> dict[str, str]:
+    """``["stage1=RUN", "encoders=FILE"]`` (a bare path = ``encoders``) -> ``{name: path}``; each name once."""
+    out: dict[str, str] = {}
+    for spec in specs:
+        name, sep, path = str(spec).partition("=")
+        if not sep:
+            name, path = "encoders", str(spec)
+        if name not in SOURCES:
+            raise InitError(f"--init {spec!r}: unknown source {name!r}; known: {', '.join(SOURCES)}")
+        if name in out:
+            raise InitError(f"--init: {name} given twice ({out[name]}, {path})")
+        if not path:
+            raise InitError(f"--init {spec!r}: no path")
+        out[name] = path
+    return out
+
+
+def encoder_prefixes(modalities: str, fuser: str, with_stage1: bool) -> tuple[str, ...]:
+    """What ``encoders`` loads into a detector of these modalities (see the module docstring)."""
+    prefixes: tuple[str, ...] = () if with_stage1 else LIDAR_PREFIXES
+    if modalities == "both":
+        prefixes += CAMERA_PREFIXES + (MMIM_PREFIXES if fuser == "mmim" else ())
+    return prefixes
+
+
+def load_sources(model: nn.Module, specs, modalities: str = "lidar", fuser: str = "conv") -> list[InitReport]:
+    """Apply every ``--init`` source to ``model``: stage 1 first, then the pre-training encoders."""
+    sources = parse_sources(specs)
+    if "stage1" in sources and modalities != "both":
+        raise InitError("--init stage1=… is the second stage of a fusion detector (--modalities both)")
+    reports = []
+    if "stage1" in sources:
+        reports.append(load_stage1(model, sources["stage1"]))
+    if "encoders" in sources:
+        prefixes = encoder_prefixes(modalities, fuser, "stage1" in sources)
+        reports.append(load_pretrained(model, sources["encoders"], prefixes))
+    return reports
+
+
+def report_json(reports) -> str:
+    """The reports as JSON (written to ``RUN_DIR/init.json``): one object per source, keyed by its name."""
+    if isinstance(reports, InitReport):
+        reports = [reports]
+    return json.dumps({r.name: {"source": r.source, "kind": r.kind, "loaded": list(r.loaded),
+                                "missing": list(r.missing), "unused": list(r.unused), "skipped": list(r.skipped)}
+                       for r in reports}, indent=1)

@@ -24,7 +24,7 @@ import yaml
 from unim2ae.config import ConfigError, apply_overrides, check_preset, from_dict, preset_of, to_dict
 from unim2ae.data.config import REFERENCE_IMAGE_WIDTH
 from unim2ae.data.detection.config import DetectionDataConfig
-from unim2ae.downstream.detection.model import DetectorConfig
+from unim2ae.downstream.detection.model import DetectorConfig, with_camera
 from unim2ae.train.config import TrainConfig, with_length
 from unim2ae.train.run_config import DataSource
 
@@ -34,6 +34,17 @@ def finetune_train_paper() -> TrainConfig:
     return dataclasses.replace(
         TrainConfig.paper(), epochs=20, batch_size=4, lr=1e-4, weight_decay=0.01, betas=(0.9, 0.999),
         warmup_steps=0, lr_policy="cyclic", momentum_policy="cyclic", ckpt_interval=2000, keep_last=4,
+    )
+
+
+def fusion_train_paper(fuser: str) -> TrainConfig:
+    """BEVFusion-SST (§8.1 ``bevfusion_sst``: AdamW 2e-4, 6 epochs, 4 per GPU) and UniM²AE w/MMIM (``unim2ae_MMIM``:
+    1e-4, 10 epochs, 2 per GPU): mmcv CosineAnnealing by epoch, 500-iteration linear warm-up from 1/3, min ratio
+    1e-3; the cyclic beta1 policy is still inherited (§8.1)."""
+    lr, epochs, batch = (2e-4, 6, 4) if fuser == "conv" else (1e-4, 10, 2)
+    return dataclasses.replace(
+        finetune_train_paper(), lr=lr, epochs=epochs, batch_size=batch, lr_policy="cosine_epoch",
+        warmup_steps=500, warmup_ratio=0.33333333, min_lr_ratio=1e-3,
     )
 
 
@@ -51,7 +62,8 @@ class FinetuneRunConfig:
 
     Attributes:
         task: ``detection`` (BEV segmentation comes with its own issue).
-        init: a pre-training export (``.safetensors``) or checkpoint to start the encoder from; ``""`` = scratch.
+        init: the weight sources, each ``NAME=PATH`` (:mod:`unim2ae.downstream.init`): ``encoders=`` a pre-training
+            export or checkpoint, ``stage1=`` a LiDAR-only fine-tuning run (two-stage fusion recipe); ``()`` = scratch.
         gt_database: the folder written by ``unim2ae build-gt-database`` (needed while GT paste runs).
         cbgs: class-balanced resampling of the training keyframes (official CBGS).
     """
@@ -62,7 +74,7 @@ class FinetuneRunConfig:
     model: DetectorConfig = field(default_factory=DetectorConfig)
     data: DetectionDataConfig = field(default_factory=DetectionDataConfig.paper)
     train: TrainConfig = field(default_factory=finetune_train_paper)
-    init: str = ""
+    init: tuple[str, ...] = ()
     gt_database: str = ""
     cbgs: bool = True
 
@@ -70,24 +82,38 @@ class FinetuneRunConfig:
         check_preset(self.preset, "fine-tuning")
 
 
-def run_preset(name: str) -> FinetuneRunConfig:
+def run_preset(name: str, modalities: str = "lidar", fuser: str = "conv") -> FinetuneRunConfig:
+    """The preset ``name`` of the LiDAR-only detector, or (``modalities="both"``) of the fusion detector with
+    ``fuser`` ``conv`` (BEVFusion-SST) or ``mmim`` (UniM²AE w/MMIM): images on, no GT paste, CBGS on (paper)."""
     check_preset(name, "fine-tuning")
+    if modalities not in ("lidar", "both"):
+        raise ConfigError(f"unknown modalities {modalities!r}; known: lidar, both")
     if name == "paper":
-        return FinetuneRunConfig()
-    return FinetuneRunConfig(
+        cfg = FinetuneRunConfig()
+        if modalities == "both":
+            cfg = dataclasses.replace(cfg, model=with_camera(cfg.model, fuser), data=DetectionDataConfig.fusion(),
+                                      train=fusion_train_paper(fuser))
+        return cfg
+    cfg = FinetuneRunConfig(
         preset=name,
         model=preset_of(DetectorConfig, name),
         data=dataclasses.replace(DetectionDataConfig.tiny(), gt_paste_stop_epoch=-1),
         train=finetune_train_tiny(),
         cbgs=False,
     )
+    if modalities == "both":
+        cfg = dataclasses.replace(cfg, model=with_camera(cfg.model, fuser),
+                                  data=dataclasses.replace(cfg.data, load_images=True))
+    return cfg
 
 
 def resolve(
     preset: str,
     source: DataSource,
     *,
-    init: str = "",
+    modalities: str = "lidar",
+    fuser: str = "conv",
+    init: tuple[str, ...] = (),
     gt_database: str = "",
     source_width: int | None = None,
     label_fraction: float | None = None,
@@ -96,7 +122,8 @@ def resolve(
     batch_size: int | None = None,
     overrides: list[str] = (),
 ) -> FinetuneRunConfig:
-    cfg = dataclasses.replace(run_preset(preset), source=source, init=init, gt_database=gt_database)
+    cfg = dataclasses.replace(run_preset(preset, modalities, fuser), source=source, init=tuple(init),
+                              gt_database=gt_database)
     if source_width is not None and source_width != REFERENCE_IMAGE_WIDTH:  # presets assume 1600-px images
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, base=cfg.data.base.for_source_width(
             source_width)))

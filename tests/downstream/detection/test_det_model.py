@@ -14,7 +14,7 @@ from unim2ae.data.detection.config import DetectionDataConfig
 from unim2ae.data.detection.dataset import DetectionDataset
 from unim2ae.downstream.detection.evaluate import evaluate_results
 from unim2ae.downstream.detection.inference import predict, write_predictions
-from unim2ae.downstream.detection.model import DETECTION_LOSS_NAMES, DetectorConfig, Detector
+from unim2ae.downstream.detection.model import DETECTION_LOSS_NAMES, Detector, DetectorConfig
 from unim2ae.downstream.init import LIDAR_PREFIXES, InitError, load_pretrained
 from unim2ae.models.unim2ae import UniM2AE
 from unim2ae.presets import tiny
