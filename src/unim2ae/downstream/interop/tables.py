@@ -1,0 +1,173 @@
+"""The key tables: official module names (hollow-503/UniM2AE ``Finetune/bevfusion`` + ``Pretrain``, mmdet / mmcv
+bricks) -> our module names, one builder per module family. Read from (official repository, HEAD 4c5379e):
+
+- ``Finetune/bevfusion/mmdet3d/models/fusion_models/bevfusion_sst.py``: ``encoders.lidar.{voxelize, voxel_encoder,
+  middle_encoder, backbone}``, ``encoders.camera.{backbone, neck, vtransform}``, ``fuser``, ``decoder.{backbone,
+  neck}``, ``heads.object`` (the voxeliser and ``SSTInputLayerV2`` hold no tensors).
+- ``necks/voxel_encoder.py`` (``DynamicVFE.vfe_layers.{i}.{linear, norm}``), ``backbones/sst_v2.py``
+  (``block_list.{i}.encoder_list.{j}.{win_attn.self_attn, linear1, linear2, norm1, norm2}``, the attached convs
+  ``conv_layer.{k}.{0: conv, 1: norm}``), ``backbones/second.py`` (``blocks.{i}`` = one flat ``nn.Sequential``
+  conv, BN, ReLU, conv, BN, ReLU, ...), ``necks/second.py`` (``deblocks.{i}.{0: (de)conv, 1: BN}``),
+  ``heads/bbox/transfusion.py`` + ``utils/transformer.py`` (TransFusionHead, ``TransformerDecoderLayer``,
+  ``PositionEmbeddingLearned``, ``FFN`` whose heads are ``{name}.0`` = mmcv ``ConvModule`` (``conv``, ``bn``) and
+  ``{name}.1`` = the final conv).
+- ``Pretrain/tools/convert.py`` (the export's renames), ``Pretrain/mmdet3d/models/mmim/*``: the MMIM is an mmcv
+  ``DetrTransformerEncoder`` of ``BaseTransformerLayer``s: ``layers.{i}.attentions.0.*``, ``ffns.0.layers.{0.0, 1}``,
+  ``norms.{0, 1}``; ``Pretrain/mmdet3d/models/backbones/swin.py`` (the pre-training Swin, Microsoft names).
+- mmdet 2.x ``backbones/swin.py`` (``stages.{i}.blocks.{j}.{norm1, attn.w_msa.{qkv, proj,
+  relative_position_bias_table, relative_position_index}, norm2, ffn.layers.{0.0, 1}}``, ``stages.{i}.downsample``,
+  ``patch_embed.{projection, norm}``, the out-index norms ``norm{s}``).
+
+Our side is read from the modules themselves (``downstream/detection/model.py`` and the modules it builds,
+``models/camera/swin.py``, ``models/fusion/mmim.py``).
+"""
+
+from __future__ import annotations
+
+from unim2ae.downstream.detection.head import REGRESSION_HEADS
+from unim2ae.downstream.interop.rules import (
+    BATCHNORM,
+    LINEAR,
+    MULTIHEAD_ATTENTION,
+    NORM,
+    WEIGHT_ONLY,
+    KeyRule,
+)
+from unim2ae.downstream.interop.transforms import official_dim_to_ours, official_rot_to_ours, unfold_merge_to_ours
+
+# the official config's object_classes (Finetune/bevfusion/configs/nuscenes/default.yaml), the heatmap's channel order
+OFFICIAL_OBJECT_CLASSES: tuple[str, ...] = (
+    "car", "truck", "construction_vehicle", "bus", "trailer", "barrier", "motorcycle", "bicycle", "pedestrian",
+    "traffic_cone",
+)
+
+
+def lidar_encoder_rules(official: str = "encoders.lidar.", ours: str = "lidar.") -> tuple[KeyRule, ...]:
+    """DynamicVFE + the SST v2 blocks (fine-tuning checkpoints and the pre-training export use the same names)."""
+    vfe, sst = f"{official}voxel_encoder.vfe_layers.{{i}}", f"{official}backbone.block_list.{{i}}.encoder_list.{{j}}"
+    our_vfe, our_sst = f"{ours}vfe.vfe_layers.{{i}}", f"{ours}encoder.blocks.{{i}}.layers.{{j}}"
+    return (
+        KeyRule(f"{vfe}.linear", f"{our_vfe}.0", WEIGHT_ONLY),
+        KeyRule(f"{vfe}.norm", f"{our_vfe}.1", BATCHNORM),
+        KeyRule(f"{sst}.win_attn.self_attn", f"{our_sst}.self_attn", MULTIHEAD_ATTENTION),
+        KeyRule(f"{sst}.linear1", f"{our_sst}.linear1", LINEAR),
+        KeyRule(f"{sst}.linear2", f"{our_sst}.linear2", LINEAR),
+        KeyRule(f"{sst}.norm1", f"{our_sst}.norm1", NORM),
+        KeyRule(f"{sst}.norm2", f"{our_sst}.norm2", NORM),
+    )
+
+
+def attached_conv_rules(official: str = "encoders.lidar.backbone.", ours: str = "attached.") -> tuple[KeyRule, ...]:
+    """SSTv2's ``conv_layer.{k}`` = (conv, norm, ReLU) -> :class:`~unim2ae.downstream.bev.AttachedConvs`."""
+    return (
+        KeyRule(f"{official}conv_layer.{{k}}.0", f"{ours}convs.{{k}}.0", WEIGHT_ONLY),
+        KeyRule(f"{official}conv_layer.{{k}}.1", f"{ours}convs.{{k}}.1", BATCHNORM),
+    )
+
+
+def _flat_sequential(part: int):
+    """Official SECOND stage = one flat Sequential of (conv, BN, ReLU) triples; ours nests each triple: official
+    index ``n`` is our layer ``n // 3``, part ``n % 3`` (0 conv, 1 BN)."""
+
+    def fields(f: dict[str, int]) -> dict[str, int] | None:
+        return {"i": f["i"], "k": f["n"] // 3} if f["n"] % 3 == part else None
+
+    return fields
+
+
+def bev_decoder_rules(official: str = "decoder.", ours: str = "decoder.") -> tuple[KeyRule, ...]:
+    """SECOND (``backbone``) + SECONDFPN (``neck``) -> :class:`~unim2ae.downstream.bev.BEVDecoder`."""
+    second = f"{official}backbone.blocks.{{i}}.{{n}}"
+    return (
+        KeyRule(second, f"{ours}backbone.blocks.{{i}}.{{k}}.0", WEIGHT_ONLY, fields=_flat_sequential(0)),
+        KeyRule(second, f"{ours}backbone.blocks.{{i}}.{{k}}.1", BATCHNORM, fields=_flat_sequential(1)),
+        KeyRule(f"{official}neck.deblocks.{{i}}.0", f"{ours}neck.deblocks.{{i}}.0", WEIGHT_ONLY),
+        KeyRule(f"{official}neck.deblocks.{{i}}.1", f"{ours}neck.deblocks.{{i}}.1", BATCHNORM),
+    )
+
+
+_HEAD_TRANSFORMS = {
+    "dim": (official_dim_to_ours, "rows (log w, log l, log h) -> (log l, log w, log h)"),
+    "rot": (official_rot_to_ours, "rows (sin θ, cos θ) -> (sin yaw, cos yaw) = (-row 1, -row 0), θ = -yaw - π/2"),
+}
+
+
+def transfusion_head_rules(official: str = "heads.object.", ours: str = "head.") -> tuple[KeyRule, ...]:
+    """TransFusionHead -> :class:`~unim2ae.downstream.detection.head.TransFusionHead` (box code converted)."""
+    o, d = official, f"{official}decoder.{{l}}"
+    od = f"{ours}decoder.{{l}}"
+    rules = [
+        KeyRule(f"{o}shared_conv", f"{ours}shared_conv", LINEAR),
+        KeyRule(f"{o}heatmap_head.0.conv", f"{ours}heatmap_head.0", WEIGHT_ONLY),
+        KeyRule(f"{o}heatmap_head.0.bn", f"{ours}heatmap_head.1", BATCHNORM),
+        KeyRule(f"{o}heatmap_head.1", f"{ours}heatmap_head.3", LINEAR),
+        KeyRule(f"{o}class_encoding", f"{ours}class_encoding", LINEAR),
+        KeyRule(f"{d}.self_attn", f"{od}.self_attn", MULTIHEAD_ATTENTION),
+        KeyRule(f"{d}.multihead_attn", f"{od}.multihead_attn", MULTIHEAD_ATTENTION),
+    ]
+    rules += [KeyRule(f"{d}.{m}", f"{od}.{m}", LINEAR) for m in ("linear1", "linear2")]
+    rules += [KeyRule(f"{d}.{m}", f"{od}.{m}", NORM) for m in ("norm1", "norm2", "norm3")]
+    for pe in ("self_posembed", "cross_posembed"):
+        p, op = f"{d}.{pe}.position_embedding_head", f"{od}.{pe}.position_embedding_head"
+        rules += [KeyRule(f"{p}.0", f"{op}.0", LINEAR), KeyRule(f"{p}.1", f"{op}.1", BATCHNORM),
+                  KeyRule(f"{p}.3", f"{op}.3", LINEAR)]
+    for name in [n for n, _ in REGRESSION_HEADS] + ["heatmap"]:
+        p, op = f"{o}prediction_heads.{{l}}.{name}", f"{ours}prediction_heads.{{l}}.heads.{name}"
+        transform, note = _HEAD_TRANSFORMS.get(name, (None, ""))
+        rules += [
+            KeyRule(f"{p}.0.conv", f"{op}.0", WEIGHT_ONLY),
+            KeyRule(f"{p}.0.bn", f"{op}.1", BATCHNORM),
+            KeyRule(f"{p}.1", f"{op}.3", LINEAR, transform=transform, note=note),
+        ]
+    return tuple(rules)
+
+
+def mmdet_swin_rules(official: str, ours: str, num_stages: int = 4, unfold_order: bool = False) -> tuple[KeyRule, ...]:
+    """mmdet SwinTransformer names -> :class:`~unim2ae.models.camera.swin.MaskedSwin` (Microsoft names).
+
+    Args:
+        official / ours: the two prefixes (e.g. ``"encoders.camera.backbone."`` -> ``"camera."``).
+        num_stages: Swin stages; mmdet's out-index norm of the last stage, ``norm{num_stages - 1}``, is our ``norm``.
+        unfold_order: the PatchMerging tensors are in mmdet's Unfold channel order (a model trained with mmdet's
+            Swin, e.g. a fine-tuned BEVFusion-SST) and are reordered to ours; False for the official pre-training
+            export, whose tensors were trained in our order and copied unreordered by ``convert.py``.
+    """
+    blk, ob = f"{official}stages.{{i}}.blocks.{{j}}", f"{ours}layers.{{i}}.blocks.{{j}}"
+    last = num_stages - 1
+    merge = dict(transform=unfold_merge_to_ours, note="PatchMerging channels: mmdet Unfold order -> ours") \
+        if unfold_order else {}
+    return (
+        KeyRule(f"{official}patch_embed.projection", f"{ours}patch_embed.proj", LINEAR),
+        KeyRule(f"{official}patch_embed.norm", f"{ours}patch_embed.norm", NORM),
+        KeyRule(f"{blk}.norm1", f"{ob}.norm1", NORM),
+        KeyRule(f"{blk}.attn.w_msa.qkv", f"{ob}.attn.qkv", LINEAR),
+        KeyRule(f"{blk}.attn.w_msa.proj", f"{ob}.attn.proj", LINEAR),
+        KeyRule(f"{blk}.attn.w_msa", f"{ob}.attn", ("relative_position_bias_table",)),
+        KeyRule(f"{blk}.attn.w_msa", None, ("relative_position_index",),
+                note="derived index buffer; ours computes it from the token coordinates"),
+        KeyRule(f"{blk}.norm2", f"{ob}.norm2", NORM),
+        KeyRule(f"{blk}.ffn.layers.0.0", f"{ob}.mlp.fc1", LINEAR),
+        KeyRule(f"{blk}.ffn.layers.1", f"{ob}.mlp.fc2", LINEAR),
+        KeyRule(f"{official}stages.{{i}}.downsample.reduction", f"{ours}layers.{{i}}.downsample.reduction",
+                WEIGHT_ONLY, **merge),
+        KeyRule(f"{official}stages.{{i}}.downsample.norm", f"{ours}layers.{{i}}.downsample.norm", NORM, **merge),
+        KeyRule(f"{official}norm{{s}}", f"{ours}norm{{s}}", NORM, fields=lambda f: f if f["s"] != last else None),
+        KeyRule(f"{official}norm{last}", f"{ours}norm", NORM),
+        # the pre-training export's final norm (convert.py keeps the name; mmdet has no such module)
+        KeyRule(f"{official}norm", f"{ours}norm", NORM),
+    )
+
+
+def mmim_rules(official: str = "fuser.", ours: str = "mmim.") -> tuple[KeyRule, ...]:
+    """The pre-trained MMIM layers (mmcv ``BaseTransformerLayer``s, operation order self_attn, norm, ffn, norm)
+    -> :class:`~unim2ae.models.fusion.mmim.MMIM` layers. The level encoding is never exported."""
+    lay, ol = f"{official}layers.{{i}}", f"{ours}layers.{{i}}"
+    attn = tuple(f"{m}.{t}" for m in ("sampling_offsets", "attention_weights", "value_proj", "output_proj")
+                 for t in LINEAR)
+    return (
+        KeyRule(f"{lay}.attentions.0", f"{ol}.self_attn", attn),
+        KeyRule(f"{lay}.ffns.0.layers.0.0", f"{ol}.ffn.0", LINEAR),
+        KeyRule(f"{lay}.ffns.0.layers.1", f"{ol}.ffn.3", LINEAR),
+        KeyRule(f"{lay}.norms.0", f"{ol}.norm1", NORM),
+        KeyRule(f"{lay}.norms.1", f"{ol}.norm2", NORM),
+    )

@@ -1,0 +1,241 @@
+"""Module trees with the official parameter names, to make "official-layout" state dicts (names and shapes from
+hollow-503/UniM2AE ``Finetune/bevfusion`` (HEAD 4c5379e), mmcv ``ConvModule`` / ``BaseTransformerLayer`` and mmdet
+2.x Swin, read for this project; written here, not copied). Only the structure matters for the state dicts; the
+few ``forward``s follow the official computation where a test compares outputs.
+
+Official trees mirrored (``name: children``):
+
+- ``encoders.lidar.voxel_encoder`` DynamicVFE: ``vfe_layers.{i}.{linear (no bias), norm (BN1d)}``
+- ``encoders.lidar.backbone`` SSTv2: ``block_list.{i}.encoder_list.{0,1}.{win_attn.self_attn (nn.MultiheadAttention),
+  linear1, linear2, norm1, norm2}``, ``conv_layer.{k}.{0 Conv2d no bias, 1 BN2d, 2 ReLU}``
+- ``decoder.backbone`` SECOND: ``blocks.{i}`` a flat Sequential (Conv, BN, ReLU) x (1 + layer_nums[i])
+- ``decoder.neck`` SECONDFPN: ``deblocks.{i}.{0 conv/deconv, 1 BN, 2 ReLU}``
+- ``heads.object`` TransFusionHead: ``shared_conv``, ``heatmap_head.{0 ConvModule(conv, bn), 1 Conv2d}``,
+  ``class_encoding``, ``decoder.{l}.{self_attn, multihead_attn, linear1, linear2, norm1-3, self_posembed,
+  cross_posembed}`` (posembed: ``position_embedding_head.{0 Conv1d, 1 BN1d, 2 ReLU, 3 Conv1d}``),
+  ``prediction_heads.{l}.{center, height, dim, rot, vel, heatmap}.{0 ConvModule(conv, bn), 1 Conv1d}``
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from unim2ae.downstream.detection.classes import NUM_CLASSES
+from unim2ae.downstream.detection.model import DetectorConfig
+
+
+class ConvModuleMirror(nn.Module):
+    """mmcv ConvModule(conv, norm, ReLU) with a norm: the conv has no bias; children ``conv``, ``bn``."""
+
+    def __init__(self, conv: nn.Module, bn: nn.Module):
+        super().__init__()
+        self.conv, self.bn = conv, bn
+
+    def forward(self, x):
+        return F.relu(self.bn(self.conv(x)))
+
+
+class VFELayer(nn.Module):
+    def __init__(self, cin: int, cout: int):
+        super().__init__()
+        self.norm = nn.BatchNorm1d(cout, eps=1e-3)
+        self.linear = nn.Linear(cin, cout, bias=False)
+
+    def forward(self, x):
+        return F.relu(self.norm(self.linear(x)))
+
+
+class DynamicVFE(nn.Module):
+    def __init__(self, in_channels: int, feat_channels: tuple[int, ...]):
+        super().__init__()
+        widths = [in_channels + 6, *feat_channels]  # + cluster centre + voxel centre offsets
+        self.vfe_layers = nn.ModuleList(
+            VFELayer(cin * (2 if i else 1), cout) for i, (cin, cout) in enumerate(zip(widths[:-1], widths[1:]))
+        )
+
+
+class WinAttn(nn.Module):
+    def __init__(self, d: int, heads: int):
+        super().__init__()
+        self.self_attn = nn.MultiheadAttention(d, heads)
+
+
+class EncoderLayer(nn.Module):
+    """Post-norm SST layer over ONE window of tokens ``x (N, d)``, ``pos (N, d)``."""
+
+    def __init__(self, d: int, heads: int, ffn: int):
+        super().__init__()
+        self.win_attn = WinAttn(d, heads)
+        self.linear1, self.linear2 = nn.Linear(d, ffn), nn.Linear(ffn, d)
+        self.norm1, self.norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
+
+    def forward(self, x, pos):
+        q = (x + pos)[:, None]  # (N, 1, d): seq-first, one window
+        x = self.norm1(x + self.win_attn.self_attn(q, q, x[:, None])[0][:, 0])
+        return self.norm2(x + self.linear2(F.gelu(self.linear1(x))))
+
+
+class ShiftBlock(nn.Module):
+    def __init__(self, d: int, heads: int, ffn: int):
+        super().__init__()
+        self.encoder_list = nn.ModuleList([EncoderLayer(d, heads, ffn), EncoderLayer(d, heads, ffn)])
+
+
+class SSTv2(nn.Module):
+    def __init__(self, d: int, heads: int, ffn: int, blocks: int, attached: int):
+        super().__init__()
+        self.block_list = nn.ModuleList(ShiftBlock(d, heads, ffn) for _ in range(blocks))
+        dil = (1, 1, 2)
+        self.conv_layer = nn.ModuleList(
+            nn.Sequential(nn.Conv2d(d, d, 3, padding=dil[k], dilation=dil[k], bias=False),
+                          nn.BatchNorm2d(d, eps=1e-3), nn.ReLU())
+            for k in range(attached)
+        )
+
+
+class SECOND(nn.Module):
+    def __init__(self, cin: int, outs, nums, strides):
+        super().__init__()
+        blocks = []
+        for c_in, c_out, n, s in zip([cin, *outs[:-1]], outs, nums, strides):
+            layers = [nn.Conv2d(c_in, c_out, 3, stride=s, padding=1, bias=False), nn.BatchNorm2d(c_out, eps=1e-3),
+                      nn.ReLU()]
+            for _ in range(n):
+                layers += [nn.Conv2d(c_out, c_out, 3, padding=1, bias=False), nn.BatchNorm2d(c_out, eps=1e-3),
+                           nn.ReLU()]
+            blocks.append(nn.Sequential(*layers))
+        self.blocks = nn.ModuleList(blocks)
+
+    def forward(self, x):
+        outs = []
+        for b in self.blocks:
+            x = b(x)
+            outs.append(x)
+        return outs
+
+
+class SECONDFPN(nn.Module):
+    def __init__(self, ins, outs, strides):
+        super().__init__()
+        deblocks = []
+        for c_in, c_out, s in zip(ins, outs, strides):
+            if s > 1:
+                up = nn.ConvTranspose2d(c_in, c_out, int(s), stride=int(s), bias=False)
+            else:
+                k = int(round(1 / s))
+                up = nn.Conv2d(c_in, c_out, k, stride=k, bias=False)
+            deblocks.append(nn.Sequential(up, nn.BatchNorm2d(c_out, eps=1e-3), nn.ReLU()))
+        self.deblocks = nn.ModuleList(deblocks)
+
+    def forward(self, feats):
+        return torch.cat([d(f) for d, f in zip(self.deblocks, feats)], 1)
+
+
+class PositionEmbeddingLearned(nn.Module):
+    def __init__(self, d: int):
+        super().__init__()
+        self.position_embedding_head = nn.Sequential(nn.Conv1d(2, d, 1), nn.BatchNorm1d(d), nn.ReLU(),
+                                                     nn.Conv1d(d, d, 1))
+
+    def forward(self, xy):  # (B, N, 2) -> (B, d, N)
+        return self.position_embedding_head(xy.transpose(1, 2))
+
+
+class TransformerDecoderLayer(nn.Module):
+    def __init__(self, d: int, heads: int, ffn: int):
+        super().__init__()
+        self.self_attn = nn.MultiheadAttention(d, heads)
+        self.multihead_attn = nn.MultiheadAttention(d, heads)
+        self.linear1, self.linear2 = nn.Linear(d, ffn), nn.Linear(ffn, d)
+        self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+        self.self_posembed, self.cross_posembed = PositionEmbeddingLearned(d), PositionEmbeddingLearned(d)
+
+    def forward(self, query, key, query_pos, key_pos):
+        """Official order: query ``[B, d, Q]``, key ``[B, d, P]``; seq-first attention inside."""
+        q_pe = self.self_posembed(query_pos).permute(2, 0, 1)
+        k_pe = self.cross_posembed(key_pos).permute(2, 0, 1)
+        query, key = query.permute(2, 0, 1), key.permute(2, 0, 1)
+        q = query + q_pe
+        query = self.norm1(query + self.self_attn(q, q, q)[0])
+        query = self.norm2(query + self.multihead_attn(query + q_pe, key + k_pe, key + k_pe)[0])
+        query = self.norm3(query + self.linear2(F.relu(self.linear1(query))))
+        return query.permute(1, 2, 0)
+
+
+class FFN(nn.Module):
+    """One attribute per head: ``Sequential(ConvModule(Conv1d, BN1d), Conv1d)`` (num_conv 2)."""
+
+    HEADS = (("center", 2), ("height", 1), ("dim", 3), ("rot", 2), ("vel", 2), ("heatmap", NUM_CLASSES))
+
+    def __init__(self, d: int, head_conv: int):
+        super().__init__()
+        for name, n in self.HEADS:
+            setattr(self, name, nn.Sequential(
+                ConvModuleMirror(nn.Conv1d(d, head_conv, 1, bias=False), nn.BatchNorm1d(head_conv)),
+                nn.Conv1d(head_conv, n, 1),
+            ))
+
+    def forward(self, x):
+        return {name: getattr(self, name)(x) for name, _ in self.HEADS}
+
+
+class TransFusionHead(nn.Module):
+    def __init__(self, cin: int, d: int, heads: int, ffn: int, head_conv: int):
+        super().__init__()
+        self.shared_conv = nn.Conv2d(cin, d, 3, padding=1, bias=True)
+        self.heatmap_head = nn.Sequential(
+            ConvModuleMirror(nn.Conv2d(d, d, 3, padding=1, bias=False), nn.BatchNorm2d(d)),
+            nn.Conv2d(d, NUM_CLASSES, 3, padding=1),
+        )
+        self.class_encoding = nn.Conv1d(NUM_CLASSES, d, 1)
+        self.decoder = nn.ModuleList([TransformerDecoderLayer(d, heads, ffn)])
+        self.prediction_heads = nn.ModuleList([FFN(d, head_conv)])
+
+
+class OfficialTransFusionLSST(nn.Module):
+    """``BEVFusion_SST`` with only the LiDAR encoder (``lidar/sstv2.yaml``), sized by our :class:`DetectorConfig`."""
+
+    def __init__(self, cfg: DetectorConfig):
+        super().__init__()
+        lc, b, h = cfg.lidar, cfg.bev, cfg.head
+        self.encoders = nn.ModuleDict({"lidar": nn.ModuleDict({
+            "voxel_encoder": DynamicVFE(lc.point_features, lc.vfe_channels),
+            "backbone": SSTv2(lc.d_model, lc.num_heads, lc.ffn_dim, lc.encoder_blocks, cfg.attached_convs),
+        })})
+        self.decoder = nn.ModuleDict({
+            "backbone": SECOND(b.in_channels, b.out_channels, b.layer_nums, b.layer_strides),
+            "neck": SECONDFPN(b.out_channels, b.fpn_out_channels, b.upsample_strides),
+        })
+        self.heads = nn.ModuleDict({"object": TransFusionHead(
+            b.out_channels_total, h.hidden_channel, h.num_heads, h.ffn_channel, h.head_conv)})
+
+
+def randomized(sd: dict[str, torch.Tensor], seed: int = 0) -> dict[str, torch.Tensor]:
+    """Distinct random values for every tensor: N(0, 1) floats, positive running variances, random counters."""
+    g = torch.Generator().manual_seed(seed)
+    out = {}
+    for k, v in sd.items():
+        if k.endswith("num_batches_tracked"):
+            out[k] = torch.randint(1, 10_000, (), generator=g, dtype=v.dtype)
+        elif k.endswith("running_var"):
+            out[k] = torch.rand(v.shape, generator=g) + 0.5
+        else:
+            out[k] = torch.randn(v.shape, generator=g)
+    return out
+
+
+def paper_manifest() -> dict[str, list[int]]:
+    """Official names -> shapes of TransFusion-L-SST at the paper size (``lidar/sstv2.yaml``)."""
+    with torch.device("meta"):
+        return {k: list(v.shape) for k, v in OfficialTransFusionLSST(DetectorConfig.paper()).state_dict().items()}
+
+
+if __name__ == "__main__":  # regenerate the committed manifest
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).with_name("official_transfusion_l_sst_paper.json")
+    path.write_text(json.dumps(paper_manifest(), indent=0) + "\n")
+    print(f"wrote {path}")
