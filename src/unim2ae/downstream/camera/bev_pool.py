@@ -158,10 +158,12 @@ def lift_splat(
     if step < 1:
         raise ValueError(f"lift_splat: depth_chunk must be >= 1 or None, got {depth_chunk}")
     acc = accumulation_dtype(torch.promote_types(depth.dtype, context.dtype))
-    rows = _rows(cells, grid.num_cells)
+    # depth bins leading (small copies: no C axis), so every chunk below is a contiguous slice
+    rows = _rows(cells, grid.num_cells).movedim(2, 0).contiguous()  # (D, B, N, fH, fW)
+    depth_d = depth.movedim(2, 0).to(acc).contiguous()  # (D, B, N, fH, fW)
+    ctx = context.to(acc)[None]  # (1, B, N, fH, fW, C)
     flat = depth.new_zeros(B * grid.num_cells + 1, C, dtype=acc)
-    ctx = context.to(acc)[:, :, None]  # (B, N, 1, fH, fW, C)
     for d0 in range(0, D, step):
-        part = depth[:, :, d0:d0 + step, ..., None].to(acc) * ctx  # (B, N, d, fH, fW, C)
-        flat.index_add_(0, rows[:, :, d0:d0 + step].reshape(-1), part.reshape(-1, C))
+        part = depth_d[d0:d0 + step, ..., None] * ctx  # (d, B, N, fH, fW, C)
+        flat.index_add_(0, rows[d0:d0 + step].reshape(-1), part.reshape(-1, C))
     return _to_layout(flat[:-1], B, grid, keep_z)
