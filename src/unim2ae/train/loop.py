@@ -95,7 +95,12 @@ class Amp:
 
 
 def resolve_amp(mode: str, device: torch.device) -> Amp:
-    """``auto``: bf16 on a GPU that supports it, fp16 + GradScaler on one that does not, fp32 on CPU."""
+    """``auto``: bf16 on a GPU that supports it, fp16 + GradScaler on one that does not, fp32 on CPU.
+
+    Asked for explicitly, both work on the CPU too: ``bf16`` without a scaler, ``fp16`` with
+    ``torch.amp.GradScaler("cpu")`` (torch >= 2.3; slow: CPU fp16 kernels are few)."""
+    if mode not in ("auto", "bf16", "fp16", "off"):
+        raise ValueError(f"train.amp: unknown mode {mode!r}; use auto, bf16, fp16 or off")
     if mode == "off" or (mode == "auto" and device.type != "cuda"):
         return Amp(None, False)
     if mode == "bf16" or (mode == "auto" and torch.cuda.is_bf16_supported()):
