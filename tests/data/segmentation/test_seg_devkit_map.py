@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import write_expansion  # noqa: I001
 from nuscenes.map_expansion.map_api import NuScenesMap, locations
+from seg_testlib import write_expansion  # noqa: I001
 
 from unim2ae.data.errors import DataError
 from unim2ae.data.segmentation import MapGroundTruth, load_map

@@ -6,7 +6,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from conftest import seg_config, write_expansion  # noqa: I001
+from seg_testlib import seg_config, write_expansion  # noqa: I001
 from shapely.affinity import affine_transform
 from shapely.geometry import LineString, Polygon, box
 

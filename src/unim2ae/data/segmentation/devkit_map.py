@@ -48,7 +48,26 @@ def expansion_path(dataroot: str | Path, location: str) -> Path:
 
 
 class Shapely2Explorer(NuScenesMapExplorer):
-    """``NuScenesMapExplorer`` whose mask drawing accepts any clipped geometry (drawn by the devkit)."""
+    """``NuScenesMapExplorer`` whose mask drawing accepts any clipped geometry (drawn by the devkit).
+
+    It also memoises ``extract_polygon`` / ``extract_line`` per token (the devkit rebuilds every
+    polygon of the layer from its node records on every ``get_map_mask`` call; the map is immutable).
+    """
+
+    def __init__(self, map_api):
+        super().__init__(map_api)
+        self._polygons: dict[str, Polygon] = {}
+        self._lines: dict[str, LineString] = {}
+
+    def extract_polygon(self, polygon_token: str) -> Polygon:
+        if polygon_token not in self._polygons:
+            self._polygons[polygon_token] = super().extract_polygon(polygon_token)
+        return self._polygons[polygon_token]
+
+    def extract_line(self, line_token: str) -> LineString:
+        if line_token not in self._lines:
+            self._lines[line_token] = super().extract_line(line_token)
+        return self._lines[line_token]
 
     @staticmethod
     def mask_for_lines(lines, mask):
