@@ -20,6 +20,7 @@ COMMANDS: dict[str, str] = {
     "finetune": "finetune",
     "make-demo-data": "make_demo_data",
     "pretrain": "pretrain",
+    "reproduce": "reproduce",
     "visualize": "visualize",
 }
 

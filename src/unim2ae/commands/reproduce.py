@@ -1,0 +1,39 @@
+"""``unim2ae reproduce --budget smoke|cpu|full --out DIR [--data D] [--only TABLE ...] [--seeds N]``.
+
+The paper's tables as one command (docs/reproduce.md): every pre-training variant and fine-tuning run is an
+ordinary run directory under DIR, skipped when complete and resumed when not; DIR/results.csv and DIR/report.md
+hold the numbers beside the paper's, with one line per claim. ``full`` writes the torchrun commands to
+DIR/commands.sh and reports whatever runs are complete.
+"""
+
+from __future__ import annotations
+
+HELP = "run the paper's tables (pre-training variants -> fine-tuning -> evaluation) and report them beside the paper's"
+
+
+def add_arguments(parser) -> None:
+    from unim2ae.experiments.budgets import BUDGETS
+    from unim2ae.experiments.tables import TABLES
+
+    parser.add_argument("--budget", choices=tuple(BUDGETS), required=True,
+                        help="smoke: the machinery in minutes; cpu: the miniature (about an hour on 2 cores); "
+                        "full: the paper protocol on nuScenes (writes the torchrun commands)")
+    parser.add_argument("--out", required=True, help="output folder (run directories, results.csv, report.md)")
+    parser.add_argument("--data", default=None,
+                        help="smoke/cpu: a folder with train/ and val/ synthetic dataroots (default: written under "
+                        "OUT/data); full: the nuScenes dataroot")
+    parser.add_argument("--only", nargs="+", choices=tuple(TABLES), default=None, metavar="TABLE",
+                        help=f"tables to run (default: the budget's set); known: {', '.join(TABLES)}")
+    parser.add_argument("--seeds", type=int, default=None, help="fine-tuning seeds per row (default: the budget's)")
+
+
+def run(args) -> int:
+    from unim2ae.experiments.pipeline import ReproduceError, reproduce
+
+    try:
+        outcome = reproduce(args.budget, args.out, data=args.data, only=args.only or (), seeds=args.seeds)
+    except (ReproduceError, ValueError, FileNotFoundError) as e:
+        print(f"reproduce: {e}")
+        return 2
+    print(f"reproduce: {len(outcome.rows)} fine-tuning runs reported in {outcome.report}")
+    return 0

@@ -1,0 +1,105 @@
+"""The three budgets of ``unim2ae reproduce`` and the ``small`` preset.
+
+- ``smoke``: every table's machinery in minutes on two CPU cores: the ``tiny`` preset, one pre-training and
+  one fine-tuning step per run, one seed, 20 % and 100 % labels only, a synthetic world of 3 + 1 keyframes.
+- ``cpu``: the miniature: the ``small`` preset, a synthetic world of separate train and held-out val scenes
+  (world seeds :data:`CPU_WORLD` used nowhere else), 3 seeds; the default tables sized for about an hour on
+  two cores (docs/reproduce.md: the measured step times behind the lengths).
+- ``full``: the paper protocol on nuScenes (``paper`` presets, official splits, torchrun on 8 GPUs); the runner
+  writes the commands (``OUT/commands.sh``) and reports the runs that are complete.
+
+``small`` is ``tiny`` with a deeper SST encoder (2 blocks instead of 1, the same widths so that pre-training
+exports load into the detector) -- overrides, not a preset of :mod:`unim2ae.config`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+SMALL_PRETRAIN_OVERRIDES: tuple[str, ...] = ("model.lidar.encoder_blocks=2",)
+SMALL_FINETUNE_OVERRIDES: tuple[str, ...] = ("model.lidar.encoder_blocks=2",)
+
+FRACTIONS: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
+
+
+@dataclass(frozen=True)
+class World:
+    """A synthetic world: separate train and val dataroots, each from its own seed (``make-demo-data``)."""
+
+    train_scenes: int
+    val_scenes: int
+    samples_per_scene: int
+    train_seed: int
+    val_seed: int
+    image_size: tuple[int, int] = (352, 198)
+    azimuth_steps: int = 256
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Attributes:
+        preset: the name the report gives (``tiny``/``small``/``paper``); ``base_preset`` is the real preset.
+        pretrain_steps / finetune_epochs / finetune_steps: run lengths (``0`` = the preset's); fine-tuning is
+            the same schedule for every variant of a fraction (epochs over the kept keyframes, or fixed steps).
+        fractions: label fractions of the data-efficiency table.
+        world: the synthetic world written under ``OUT/data`` when ``--data`` is not given; None = nuScenes.
+        default_tables: the tables run when ``--only`` is not given.
+        torchrun: the launcher prefix of the training commands (``full``); ``""`` = in this process.
+    """
+
+    name: str
+    preset: str
+    base_preset: str
+    pretrain_overrides: tuple[str, ...] = ()
+    finetune_overrides: tuple[str, ...] = ()
+    pretrain_steps: int = 0
+    finetune_epochs: int = 0
+    finetune_steps: int = 0
+    batch_size: int | None = None
+    seeds: int = 1
+    fractions: tuple[float, ...] = FRACTIONS
+    world: World | None = None
+    default_tables: tuple[str, ...] = ()
+    version: str = "v1.0-mini"
+    train_split: str = ""
+    val_split: str = ""
+    torchrun: str = ""
+    gt_database: bool = False
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def in_process(self) -> bool:
+        return not self.torchrun
+
+
+ALL_TABLES = ("detection", "data_efficiency", "module_ablation", "masking_ratio", "z_layers")
+
+SMOKE_WORLD = World(train_scenes=1, val_scenes=1, samples_per_scene=3, train_seed=14_001, val_seed=14_002)
+CPU_WORLD = World(train_scenes=6, val_scenes=2, samples_per_scene=8, train_seed=14_101, val_seed=14_102)
+
+BUDGETS: dict[str, Budget] = {
+    "smoke": Budget(
+        name="smoke", preset="tiny", base_preset="tiny", pretrain_steps=1, finetune_steps=1, batch_size=1, seeds=1,
+        fractions=(0.2, 1.0), world=SMOKE_WORLD, default_tables=ALL_TABLES,
+        finetune_overrides=("train.ckpt_interval=1",),
+        notes=("machinery only: one step per run, numbers are meaningless",),
+    ),
+    "cpu": Budget(
+        name="cpu", preset="small", base_preset="tiny", pretrain_overrides=SMALL_PRETRAIN_OVERRIDES,
+        finetune_overrides=SMALL_FINETUNE_OVERRIDES, pretrain_steps=150, finetune_epochs=3, batch_size=2, seeds=3,
+        world=CPU_WORLD, default_tables=("detection", "data_efficiency"),
+        notes=("the miniature: small models and a small synthetic world; directions, not magnitudes",),
+    ),
+    "full": Budget(
+        name="full", preset="paper", base_preset="paper", seeds=3, default_tables=ALL_TABLES,
+        version="v1.0-trainval", train_split="train", val_split="val",
+        torchrun="torchrun --nproc_per_node=8 -m unim2ae", gt_database=True,
+        notes=("the paper protocol: paper presets and schedules, nuScenes train -> val",),
+    ),
+}
+
+
+def budget(name: str) -> Budget:
+    if name not in BUDGETS:
+        raise ValueError(f"unknown budget {name!r}; known: {', '.join(BUDGETS)}")
+    return BUDGETS[name]

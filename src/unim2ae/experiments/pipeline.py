@@ -1,0 +1,75 @@
+"""One reproduction end to end: data -> plan -> runs -> results.csv -> report.md (what ``unim2ae reproduce`` runs)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from unim2ae.experiments.budgets import budget as get_budget
+from unim2ae.experiments.report import write_report, write_results
+from unim2ae.experiments.runner import ReproduceError, Reproduction, check_budget_folder, make_plan, training_records
+from unim2ae.experiments.tables import table as get_table
+from unim2ae.experiments.world import sources
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What a reproduction did: ``actions`` (run dir, state found), the results rows, the report, pending commands."""
+
+    actions: tuple[tuple[str, str], ...]
+    rows: tuple[dict, ...]
+    report: Path
+    commands: tuple[str, ...]
+
+
+def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, only: Sequence[str] = (),
+              seeds: int | None = None, log: Callable[[str], None] = print) -> Outcome:
+    """Run (or, for ``full``, write the commands of) every run the chosen tables need, then report."""
+    start = time.perf_counter()
+    budget = get_budget(budget_name)
+    out = Path(out)
+    tables = tuple(only) or budget.default_tables
+    for name in tables:
+        get_table(name)  # unknown names fail before any work
+    seeds = budget.seeds if seeds is None else int(seeds)
+    if seeds < 1:
+        raise ValueError(f"--seeds must be >= 1, got {seeds}")
+    check_budget_folder(out, budget)
+    train, val = sources(budget, out, data, log)
+    gt_database = ""
+    pending: list[str] = []
+    if budget.gt_database:
+        gt_database = str(out / "gt_database")
+        if not (out / "gt_database").is_dir():
+            pending.append(f"python -m unim2ae build-gt-database --data {train.root} --version {train.version} "
+                           f"--split {train.split} --out {gt_database}")
+    plan = make_plan(budget, tables, seeds)
+    log(f"reproduce: budget {budget.name}, tables {', '.join(tables)}: {len(plan.pretrain)} pre-trainings, "
+        f"{len(plan.finetune)} fine-tunings")
+    rep = Reproduction(budget, out, train, val, gt_database=gt_database, log=log)
+    rows = rep.run(plan)
+    pending += rep.commands
+    if pending:
+        (out / "commands.sh").write_text("#!/bin/sh\nset -e\n" + "\n".join(pending) + "\n")
+        log(f"reproduce: {len(pending)} commands to run are in {out / 'commands.sh'}")
+    merged = write_results(out / "results.csv", rows)
+    mine = {j.rel_dir for j in plan.finetune}
+    curves: dict[str, dict[str, list[dict]]] = {"pretrain": {}}
+    for name in plan.pretrain:
+        if (rep.pretrain_dir(name) / "metrics.jsonl").is_file():
+            curves["pretrain"][name] = training_records(rep.pretrain_dir(name))
+    for t in plan.tables:
+        curves[t.name] = {j.rel_dir: training_records(rep.finetune_dir(j)) for j in plan.finetune
+                          if any(r.variant == j.variant and abs(r.fraction - j.fraction) < 1e-9 for r in t.rows)
+                          and (rep.finetune_dir(j) / "metrics.jsonl").is_file()}
+    data_text = (f"synthetic world: train {train.root}, held-out val {val.root} ({len(val.scenes)} scenes)"
+                 if budget.world else f"nuScenes {train.root} ({train.version}): {train.split} -> {val.split}")
+    report = write_report(out, budget, plan.tables, [r for r in merged if r["run"] in mine], data=data_text,
+                          seeds=seeds, wall_s=time.perf_counter() - start, curves=curves, pending=pending)
+    log(f"reproduce: wrote {out / 'results.csv'} and {report}")
+    return Outcome(tuple(rep.actions), tuple(rows), report, tuple(pending))
+
+
+__all__ = ["Outcome", "ReproduceError", "reproduce"]

@@ -1,0 +1,203 @@
+"""``OUT/results.csv`` (one row per fine-tuning run) and ``OUT/report.md`` (the paper's tables beside this run's,
+one line per claim, the data-efficiency curve and the training curves as PNGs)."""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+from unim2ae.experiments.budgets import Budget
+from unim2ae.experiments.claims import judge
+from unim2ae.experiments.tables import Row, Table
+from unim2ae.experiments.variants import variant
+
+ID_COLUMNS = ("run", "task", "variant", "fraction", "seed", "pretrain_steps", "finetune_steps", "finetune_s",
+              "final_loss")
+
+
+# ------------------------------------------------------------------------------------------- results.csv
+def _number(text: str):
+    try:
+        v = float(text)
+    except (TypeError, ValueError):
+        return text
+    return int(v) if v.is_integer() and "." not in text and "e" not in text.lower() else v
+
+
+def read_results(path: Path) -> list[dict]:
+    """Rows of ``results.csv`` with numbers parsed (``[]`` when the file does not exist)."""
+    if not Path(path).is_file():
+        return []
+    with open(path, newline="") as f:
+        return [{k: _number(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def write_results(path: Path, rows: Iterable[dict]) -> list[dict]:
+    """Merge ``rows`` into ``results.csv`` (by ``run``; the new row wins) and write it; the merged rows."""
+    merged = {r["run"]: r for r in read_results(path)}
+    merged.update({r["run"]: r for r in rows})
+    out = [merged[k] for k in sorted(merged)]
+    metrics = sorted({k for r in out for k in r} - set(ID_COLUMNS), key=lambda k: (k.startswith("AP_"), k))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=[*ID_COLUMNS, *metrics], restval="")
+        w.writeheader()
+        w.writerows(out)
+    return out
+
+
+# ------------------------------------------------------------------------------------------- aggregation
+def values(rows: Sequence[dict], task: str, variant_name: str, fraction: float, metric: str) -> list[float]:
+    """The metric over seeds for one (task, variant, fraction), seed order; NaN-free."""
+    sel = [r for r in rows if r["task"] == task and r["variant"] == variant_name
+           and abs(float(r["fraction"]) - fraction) < 1e-9]
+    vals = [float(r.get(metric, math.nan)) for r in sorted(sel, key=lambda r: int(r["seed"]))]
+    return [v for v in vals if math.isfinite(v)]
+
+
+def mean_std(vals: Sequence[float]) -> tuple[float, float]:
+    if not vals:
+        return math.nan, math.nan
+    m = sum(vals) / len(vals)
+    s = math.sqrt(sum((v - m) ** 2 for v in vals) / (len(vals) - 1)) if len(vals) > 1 else math.nan
+    return m, s
+
+
+def _cell(vals: Sequence[float]) -> str:
+    m, s = mean_std(vals)
+    if not vals:
+        return "\u2014"
+    return f"{m:.1f}" if len(vals) == 1 else f"{m:.1f} \u00b1 {s:.1f}"
+
+
+def _metric_header(m: str) -> str:
+    return m[3:].replace("_", " ") if m.startswith("AP_") else m
+
+
+def render_table(table: Table, rows: Sequence[dict], budget: Budget) -> str:
+    """One table in the paper's layout: the layout cells, then per metric ``ours / paper``, then seeds."""
+    head = [*table.layout, *(f"{_metric_header(m)} (ours / paper)" for m in table.metrics), "seeds"]
+    lines = [f"### {table.title}", "", table.note, "", "| " + " | ".join(head) + " |",
+             "|" + "---|" * len(head)]
+    for row in table.rows:
+        lines.append("| " + " | ".join([*row.marks, *_row_cells(table, row, rows, budget)]) + " |")
+    return "\n".join(lines)
+
+
+def _row_cells(table: Table, row: Row, rows: Sequence[dict], budget: Budget) -> list[str]:
+    paper = [f"{row.paper[m]:.1f}" if m in row.paper else "\u2014" for m in table.metrics]
+    if row.not_applicable:
+        return [f"n/a / {p}" for p in paper] + [f"n/a: {row.not_applicable}"]
+    if not any(abs(row.fraction - f) < 1e-9 for f in budget.fractions):
+        return [f"\u2014 / {p}" for p in paper] + ["not run at this budget"]
+    ours = [values(rows, table.task, row.variant, row.fraction, m) for m in table.metrics]
+    n = max((len(v) for v in ours), default=0)
+    return [f"{_cell(v)} / {p}" for v, p in zip(ours, paper)] + [str(n)]
+
+
+def claim_lines(table: Table, rows: Sequence[dict]) -> list[str]:
+    return [f"- {judge(c, rows, table.task).line}" for c in table.claims]
+
+
+# ------------------------------------------------------------------------------------------- plots
+def plot_data_efficiency(table: Table, rows: Sequence[dict], budget: Budget, path: Path) -> bool:
+    """mAP and NDS against the label fraction, per variant (mean ± std over seeds), the paper's dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    drawn = False
+    for ax, metric in zip(axes, ("mAP", "NDS")):
+        for k, name in enumerate(dict.fromkeys(r.variant for r in table.rows)):
+            rs = sorted((r for r in table.rows if r.variant == name), key=lambda r: r.fraction)
+            xs, ms, ss = [], [], []
+            for r in rs:
+                m, s = mean_std(values(rows, table.task, name, r.fraction, metric))
+                if math.isfinite(m):
+                    xs.append(100 * r.fraction)
+                    ms.append(m)
+                    ss.append(0.0 if math.isnan(s) else s)
+            color = f"C{k}"
+            if xs:
+                ax.errorbar(xs, ms, yerr=ss, marker="o", capsize=3, color=color, label=f"{variant(name).label}")
+                drawn = True
+            ax.plot([100 * r.fraction for r in rs], [r.paper.get(metric, math.nan) for r in rs], "--",
+                    color=color, alpha=0.5, label=f"paper: {rs[0].marks[-1]}")
+        ax.set_xlabel("labelled keyframes (%)")
+        ax.set_ylabel(metric)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"data efficiency ({budget.name} budget, preset {budget.preset}); dashed: the paper")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return drawn
+
+
+def plot_curves(runs: dict[str, list[dict]], path: Path, title: str) -> bool:
+    """The training loss of each run (one line per run) against the step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for name, recs in runs.items():
+        if recs:
+            ax.plot([r["step"] for r in recs], [r["loss"] for r in recs], lw=1, marker="." if len(recs) < 5 else None,
+                    label=name)
+    ax.set_xlabel("step")
+    ax.set_ylabel("training loss")
+    ax.set_yscale("log")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    if runs:
+        ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return any(runs.values())
+
+
+# ------------------------------------------------------------------------------------------- report.md
+def write_report(out: Path, budget: Budget, tables: Sequence[Table], rows: Sequence[dict], *, data: str,
+                 seeds: int, wall_s: float, curves: dict[str, dict[str, list[dict]]],
+                 pending: Sequence[str] = ()) -> Path:
+    """``OUT/report.md`` with its PNGs; ``curves``: table or ``pretrain`` -> run -> step records."""
+    out = Path(out)
+    train_s = sum(float(r.get("finetune_s", 0) or 0) for r in rows)
+    lines = [
+        "# unim2ae reproduce: does pre-training help?", "",
+        f"- budget: **{budget.name}** ({'; '.join(budget.notes)})",
+        f"- preset: {budget.preset} (real preset {budget.base_preset}"
+        + (f"; overrides {', '.join(budget.pretrain_overrides)}" if budget.pretrain_overrides else "") + ")",
+        f"- run lengths: pre-training {budget.pretrain_steps or 'preset'} steps; fine-tuning "
+        + (f"{budget.finetune_steps} steps" if budget.finetune_steps else f"{budget.finetune_epochs or 'preset'} "
+           "epochs over the kept keyframes") + f"; batch {budget.batch_size or 'preset'}",
+        f"- data: {data}",
+        f"- seeds: {seeds} fine-tuning seeds (0..{seeds - 1}, none selected); one pre-training per variant",
+        f"- wall time of this invocation: {wall_s:.0f} s; fine-tuning compute in results.csv: {train_s:.0f} s",
+        "- numbers: percent (mAP, NDS, AP, TP errors x 100) on the held-out scenes, mean \u00b1 std over seeds; "
+        "paper numbers are nuScenes val at the paper's scale, so only the directions compare.", "",
+    ]
+    if pending:
+        lines += ["**Not complete yet** (run these, then rerun this command to report them):", "", "```",
+                  *pending, "```", ""]
+    for t in tables:
+        lines += [render_table(t, rows, budget), "", "Claims (direction at this scale):", "", *claim_lines(t, rows), ""]
+        if t.name == "data_efficiency":
+            png = out / "data_efficiency.png"
+            if plot_data_efficiency(t, rows, budget, png):
+                lines += [f"![data efficiency]({png.name})", ""]
+        png = out / f"curves_{t.name}.png"
+        if plot_curves(curves.get(t.name, {}), png, f"fine-tuning loss, {t.name}"):
+            lines += [f"![training curves, {t.name}]({png.name})", ""]
+    png = out / "curves_pretrain.png"
+    if plot_curves(curves.get("pretrain", {}), png, "pre-training loss"):
+        lines += ["### Pre-training", "", f"![pre-training curves]({png.name})", ""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path

@@ -1,0 +1,240 @@
+"""Plan the run directories of a reproduction and make each one complete: skip, resume or start.
+
+Layout under ``OUT``::
+
+    budget.json                        the budget of this folder (another budget is refused)
+    data/train, data/val               the synthetic world (smoke / cpu, when --data is not given)
+    pretrain/<variant>/                a pre-training run directory (+ encoders.safetensors, its export)
+    <task>/<variant>/f<pct>/seed<k>/   a fine-tuning run directory (+ eval/: the devkit's metrics)
+    results.csv, report.md, *.png      see :mod:`.report`
+
+Every run is an ordinary run directory of ``unim2ae pretrain`` / ``finetune``, driven in this process through
+:func:`unim2ae.cli.main`. A run is complete when its ``metrics.jsonl`` says ``done`` at the step of its newest
+checkpoint (and that step reaches the budget's length); a run with a checkpoint that is not complete is resumed
+(``--resume``), one without is started. So rerunning costs nothing, an interrupted reproduction continues, and a
+grid with more seeds or tables reuses the runs it shares with a smaller one.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from unim2ae.experiments.budgets import Budget
+from unim2ae.experiments.tables import TABLES, Table
+from unim2ae.experiments.tasks import TASKS, Source
+from unim2ae.experiments.variants import variant
+from unim2ae.train.checkpoint import latest_checkpoint
+from unim2ae.train.logging import read_metrics
+
+
+class ReproduceError(RuntimeError):
+    """A step of the reproduction failed or the output folder does not fit; the message says which."""
+
+
+@dataclass(frozen=True)
+class FinetuneJob:
+    """One fine-tuning run: ``variant``'s encoder fine-tuned for ``task`` on ``fraction`` of the labels."""
+
+    task: str
+    variant: str
+    fraction: float
+    seed: int
+
+    @property
+    def rel_dir(self) -> str:
+        return f"{self.task}/{self.variant}/f{round(self.fraction * 100):03d}/seed{self.seed}"
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The runs the chosen tables need, de-duplicated: pre-training variants and fine-tuning jobs."""
+
+    tables: tuple[Table, ...]
+    pretrain: tuple[str, ...]
+    finetune: tuple[FinetuneJob, ...]
+
+
+def make_plan(budget: Budget, tables: Sequence[str], seeds: int) -> Plan:
+    """The runs of ``tables`` at this budget: each runnable row at each budget fraction, seeds ``0..seeds-1``."""
+    chosen = tuple(TABLES[t] for t in tables)
+    jobs: dict[FinetuneJob, None] = {}
+    for t in chosen:
+        for row in t.runnable_rows:
+            if not any(abs(row.fraction - f) < 1e-9 for f in budget.fractions):
+                continue
+            for s in range(seeds):
+                jobs[FinetuneJob(t.task, row.variant, row.fraction, s)] = None
+    pre = {j.variant: None for j in jobs if variant(j.variant).pretrained}
+    return Plan(chosen, tuple(pre), tuple(jobs))
+
+
+# ------------------------------------------------------------------------------------------- run state
+def checkpoint_step(run_dir: Path) -> int | None:
+    """Optimizer steps of the newest checkpoint in ``run_dir`` (None: no checkpoint)."""
+    latest = latest_checkpoint(Path(run_dir) / "checkpoints")
+    return None if latest is None else int(latest.name.split("_")[1])
+
+
+def run_state(run_dir: Path, target_steps: int = 0) -> str:
+    """``complete`` | ``partial`` (a checkpoint to resume from) | ``new``."""
+    step = checkpoint_step(run_dir)
+    if step is None:
+        return "new"
+    if target_steps > 0 and step < target_steps:
+        return "partial"
+    done = [r for r in read_metrics(run_dir) if r.get("event") == "done"]
+    return "complete" if done and done[-1]["step"] == step else "partial"
+
+
+def training_records(run_dir: Path) -> list[dict]:
+    """The step records (``loss``, ``step_s`` ...) of a run, the last one per step (a resumed run may repeat)."""
+    by = {}
+    for r in read_metrics(run_dir):
+        if "loss" in r and "step" in r:
+            by[r["step"]] = r
+    return [by[k] for k in sorted(by)]
+
+
+# ------------------------------------------------------------------------------------------- the runner
+@dataclass
+class Reproduction:
+    """Drives the runs of one :class:`Plan`; ``actions`` records what each run needed (for the log and tests)."""
+
+    budget: Budget
+    out: Path
+    train: Source
+    val: Source
+    gt_database: str = ""
+    log: Callable[[str], None] = print
+    actions: list[tuple[str, str]] = field(default_factory=list)
+    commands: list[str] = field(default_factory=list)
+
+    # -- helpers
+    def _main(self, argv: list[str], what: str) -> None:
+        from unim2ae.cli import main
+
+        self.log(f"reproduce: unim2ae {' '.join(argv)}")
+        rc = main(argv)
+        if rc != 0:
+            raise ReproduceError(f"{what}: `unim2ae {' '.join(argv)}` exited with {rc}")
+
+    def _length(self, steps: int, epochs: int = 0) -> list[str]:
+        if steps > 0:
+            return ["--steps", str(steps)]
+        return ["--epochs", str(epochs)] if epochs > 0 else []
+
+    def _train(self, kind: str, run_dir: Path, new_args: list[str], length: list[str], target: int) -> str:
+        state = run_state(run_dir, target)
+        self.actions.append((str(run_dir.relative_to(self.out)), state))
+        if state == "complete":
+            self.log(f"reproduce: {run_dir.relative_to(self.out)}: complete, skipped")
+            return state
+        if state == "partial":
+            argv = [kind, "--resume", str(run_dir), *length]
+        else:
+            argv = [kind, *new_args, "--out", str(run_dir), *length]
+        if not self.budget.in_process:
+            self.commands.append(f"{self.budget.torchrun} {' '.join(argv)}")
+            return state
+        self._main(argv, f"{kind} {run_dir}")
+        if run_state(run_dir, target) != "complete":
+            raise ReproduceError(f"{run_dir}: {kind} returned but the run is not complete (interrupted?)")
+        return state
+
+    # -- pre-training
+    def pretrain_dir(self, name: str) -> Path:
+        return self.out / "pretrain" / name
+
+    def export_path(self, name: str) -> Path:
+        return self.pretrain_dir(name) / "encoders.safetensors"
+
+    def ensure_pretrain(self, name: str) -> Path:
+        """The variant's pre-training run, complete, and its export (re-exported if the run moved on)."""
+        b, v, run = self.budget, variant(name), self.pretrain_dir(name)
+        new = ["--data", self.train.root, "--version", self.train.version, "--preset", b.base_preset,
+               *(["--split", self.train.split] if self.train.split else []),
+               *(["--batch-size", str(b.batch_size)] if b.batch_size else []),
+               *(f"--{o}" for o in (*b.pretrain_overrides, *v.overrides)), "--train.progress=false"]
+        self._train("pretrain", run, new, self._length(b.pretrain_steps), b.pretrain_steps)
+        export = self.export_path(name)
+        step = checkpoint_step(run)
+        manifest = export.with_suffix(".json")
+        fresh = manifest.is_file() and json.loads(manifest.read_text()).get("info", {}).get("step") == step
+        if not fresh:
+            argv = ["export", "--checkpoint", str(run), "--out", str(export)]
+            if b.in_process:
+                self._main(argv, f"export {name}")
+            else:
+                self.commands.append(f"python -m unim2ae {' '.join(argv)}")
+        return export
+
+    # -- fine-tuning and evaluation
+    def finetune_dir(self, job: FinetuneJob) -> Path:
+        return self.out / job.rel_dir
+
+    def ensure_finetune(self, job: FinetuneJob) -> dict[str, float] | None:
+        """Fine-tune (skip / resume / start) and evaluate ``job``; its metrics, or None if not run here."""
+        b, task, v = self.budget, TASKS[job.task], variant(job.variant)
+        init = str(self.export_path(job.variant).resolve()) if v.pretrained else ""
+        run = self.finetune_dir(job)
+        new = task.finetune_args(train=self.train, preset=b.base_preset, init=init, fraction=job.fraction,
+                                 seed=job.seed, gt_database=self.gt_database)
+        new += [*(["--batch-size", str(b.batch_size)] if b.batch_size else []),
+                *(f"--{o}" for o in b.finetune_overrides), "--train.progress=false"]
+        self._train("finetune", run, new, self._length(b.finetune_steps, b.finetune_epochs), b.finetune_steps)
+        step = checkpoint_step(run)
+        if step is None or run_state(run, b.finetune_steps) != "complete":
+            return None
+        eval_dir = run / "eval"
+        stamp = eval_dir / "checkpoint_step.txt"
+        if not (stamp.is_file() and stamp.read_text().strip() == str(step)):
+            argv = ["evaluate", *task.evaluate_args(run, self.val, eval_dir)]
+            if not b.in_process:
+                self.commands.append(f"python -m unim2ae {' '.join(argv)} && echo {step} > {stamp}")
+                return None
+            self._main(argv, f"evaluate {run}")
+            stamp.write_text(f"{step}\n")
+        return task.read_metrics(eval_dir)
+
+    # -- the whole plan
+    def run(self, plan: Plan) -> list[dict]:
+        """Make every run of ``plan`` complete (in order: pre-trainings, then fine-tunings); the results rows."""
+        for name in plan.pretrain:
+            self.ensure_pretrain(name)
+        rows = []
+        for job in plan.finetune:
+            metrics = self.ensure_finetune(job)
+            if metrics is None:
+                continue
+            run = self.finetune_dir(job)
+            recs = training_records(run)
+            pre = self.pretrain_dir(job.variant)
+            rows.append({
+                "run": job.rel_dir, "task": job.task, "variant": job.variant, "fraction": job.fraction,
+                "seed": job.seed, "pretrain_steps": checkpoint_step(pre) if variant(job.variant).pretrained else 0,
+                "finetune_steps": checkpoint_step(run), "finetune_s": round(sum(r.get("step_s", 0) for r in recs), 1),
+                "final_loss": recs[-1]["loss"] if recs else float("nan"), **metrics,
+            })
+        return rows
+
+
+def check_budget_folder(out: Path, budget: Budget) -> None:
+    """Record the budget in ``OUT/budget.json``; a folder made by another budget is a :class:`ReproduceError`."""
+    path = out / "budget.json"
+    mine = json.loads(json.dumps(asdict(budget)))
+    if path.is_file():
+        theirs = json.loads(path.read_text())
+        if theirs != mine:
+            raise ReproduceError(f"{out} holds a reproduction of budget {theirs.get('name')!r} with other settings; "
+                                 "use another --out")
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(mine, indent=1) + "\n")
+
+
+def now() -> float:
+    return time.perf_counter()

@@ -1,0 +1,203 @@
+"""The paper's tables as data: rows (a variant fine-tuned at a label fraction), the paper's numbers, the claims.
+
+Implemented: the LiDAR-only detection tables (task ``detection``: TransFusion-L-SST fine-tuned from each
+variant's LiDAR encoder). The paper's module-ablation, masking-ratio and z-layer tables are fusion (C+L)
+detection results; here they are measured with the LiDAR-only detector (only the LiDAR encoder transfers,
+but each row is still its own pre-training), so only their directions compare. Fusion detection and BEV
+segmentation join :data:`TABLES` when their fine-tuning lands.
+
+Paper numbers are in percent (mAP, NDS, AP, TP errors x 100), as the paper prints them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from unim2ae.downstream.detection.classes import DETECTION_CLASSES
+
+CLASS_SHORT = ("Car", "Truck", "C.V.", "Bus", "Trailer", "Barrier", "Motor", "Bike", "Ped.", "T.C.")
+TP_METRICS = ("mATE", "mASE", "mAOE", "mAVE", "mAAE")
+CLASS_METRICS = tuple(f"AP_{c}" for c in DETECTION_CLASSES)
+
+
+@dataclass(frozen=True)
+class Row:
+    """One line of a table: ``variant`` fine-tuned on ``fraction`` of the labels.
+
+    Attributes:
+        marks: the paper's layout cells left of the metrics (checkmarks, masking ratios, z layers).
+        paper: metric -> the paper's number (percent); missing = the paper has none.
+        not_applicable: why this row cannot be measured on this task (e.g. nothing transfers); ``""`` = run it.
+    """
+
+    label: str
+    variant: str
+    fraction: float = 1.0
+    marks: tuple[str, ...] = ()
+    paper: dict[str, float] = field(default_factory=dict)
+    not_applicable: str = ""
+
+
+@dataclass(frozen=True)
+class Claim:
+    """``better`` > ``worse`` on ``metric`` at ``fraction`` (paired by fine-tuning seed)."""
+
+    text: str
+    better: str
+    worse: str
+    metric: str = "NDS"
+    fraction: float = 1.0
+
+
+@dataclass(frozen=True)
+class Table:
+    name: str
+    title: str
+    task: str
+    note: str
+    layout: tuple[str, ...]
+    metrics: tuple[str, ...]
+    rows: tuple[Row, ...]
+    claims: tuple[Claim, ...]
+
+    @property
+    def runnable_rows(self) -> tuple[Row, ...]:
+        return tuple(r for r in self.rows if not r.not_applicable)
+
+
+def _paper(names: tuple[str, ...], values: tuple[float, ...]) -> dict[str, float]:
+    return dict(zip(names, values))
+
+
+# --------------------------------------------------------------------------- Table 1 (LiDAR rows)
+DETECTION = Table(
+    name="detection",
+    title="3-D detection on the held-out scenes (paper Table: nuScenes val, LiDAR rows)",
+    task="detection",
+    note="TransFusion-L-SST from scratch vs initialised with the UniM2AE LiDAR encoder, 100 % labels.",
+    layout=("Method",),
+    metrics=("NDS", "mAP", *TP_METRICS),
+    rows=(
+        Row("TransFusion-L-SST", "scratch", marks=("TransFusion-L-SST",),
+            paper=_paper(("NDS", "mAP", *TP_METRICS), (69.9, 65.0, 28.0, 25.3, 30.1, 24.1, 19.0))),
+        Row("+UniM2AE-L", "unim2ae", marks=("TransFusion-L-SST+UniM2AE-L",),
+            paper=_paper(("NDS", "mAP", *TP_METRICS), (70.4, 65.7, 28.0, 25.2, 29.5, 23.5, 18.6))),
+    ),
+    claims=(
+        Claim("UniM2AE-L > scratch (NDS, 100 % labels)", "unim2ae", "scratch", "NDS"),
+        Claim("UniM2AE-L > scratch (mAP, 100 % labels)", "unim2ae", "scratch", "mAP"),
+    ),
+)
+
+# --------------------------------------------------------------------------- data efficiency (L rows)
+_DE_PAPER = {  # fraction -> (Random, UniM2AE): mAP, NDS, then the ten classes
+    0.2: ((44.3, 56.3, 78.8, 41.1, 13.1, 50.7, 18.8, 52.8, 46.1, 17.3, 75.7, 49.1),
+          (50.0, 60.0, 81.0, 47.8, 12.0, 57.3, 24.0, 62.3, 51.2, 26.8, 81.4, 55.8)),
+    0.4: ((50.9, 60.5, 81.4, 47.6, 13.7, 58.0, 24.5, 61.3, 57.7, 30.1, 80.4, 54.4),
+          (52.9, 62.6, 82.7, 49.2, 15.8, 60.1, 23.7, 65.5, 58.4, 31.2, 83.8, 58.9)),
+    0.6: ((51.9, 61.7, 82.2, 49.0, 15.6, 61.2, 24.9, 62.9, 56.3, 32.1, 81.6, 53.1),
+          (54.7, 63.8, 83.1, 51.0, 17.3, 62.5, 26.9, 65.1, 62.2, 35.7, 83.4, 59.9)),
+    0.8: ((52.7, 62.5, 82.3, 49.6, 16.0, 63.3, 25.8, 60.7, 58.6, 31.6, 82.0, 56.7),
+          (55.6, 64.6, 83.4, 52.9, 18.2, 64.2, 29.4, 64.7, 63.1, 36.1, 84.5, 58.8)),
+    1.0: ((53.6, 63.0, 82.3, 49.8, 16.7, 64.0, 26.2, 60.9, 61.7, 33.0, 82.2, 58.9),
+          (55.8, 64.6, 83.3, 51.3, 17.6, 63.7, 28.6, 65.4, 62.8, 40.8, 83.9, 60.3)),
+}
+_DE_METRICS = ("mAP", "NDS", *CLASS_METRICS)
+
+
+def _pct(f: float) -> str:
+    return f"{round(f * 100)} %"
+
+
+DATA_EFFICIENCY = Table(
+    name="data_efficiency",
+    title="Data-efficient detection, LiDAR (paper Table: data efficiency, L rows)",
+    task="detection",
+    note="Each fraction keeps keyframes by the official rule (timestamp order, index mod 5); every variant of a "
+         "fraction trains the same epochs over the same keyframes. The paper's L rows use an anchor-based "
+         "detector (Voxel-MAE protocol); here the TransFusion-L-SST of the detection table.",
+    layout=("Data amount", "Initialization"),
+    metrics=_DE_METRICS,
+    rows=tuple(
+        Row(f"{_pct(f)} {init}", v, fraction=f, marks=(_pct(f), init), paper=_paper(_DE_METRICS, _DE_PAPER[f][k]))
+        for f in sorted(_DE_PAPER) for k, (init, v) in enumerate((("Random", "scratch"), ("UniM2AE", "unim2ae")))
+    ),
+    claims=tuple(
+        Claim(f"pre-trained > scratch at {_pct(f)} labels ({m})", "unim2ae", "scratch", m, f)
+        for f in sorted(_DE_PAPER) for m in ("NDS", "mAP")
+    ),
+)
+
+# --------------------------------------------------------------------------- module ablation
+_Y = "\u2713"
+MODULE_ABLATION = Table(
+    name="module_ablation",
+    title="Input modality and interaction space of the pre-training (paper Table: module ablation)",
+    task="detection",
+    note="The paper fine-tunes a C+L detector; here the LiDAR-only detector, so only the LiDAR encoder of each "
+         "pre-training transfers (camera-only pre-training has none: not applicable). The paper's row "
+         "'C+L without interaction' combines two uni-modal pre-trainings; here it is one joint C+L pre-training "
+         "in the 3-D volume with MMIM off.",
+    layout=("Camera", "LiDAR", "BEV", "3D Volume"),
+    metrics=("mAP", "NDS"),
+    rows=(
+        Row("scratch", "scratch", marks=("", "", "", ""), paper={"mAP": 59.0, "NDS": 61.8}),
+        Row("camera only", "camera_only", marks=(_Y, "", "", ""), paper={"mAP": 59.7, "NDS": 62.6},
+            not_applicable="no LiDAR encoder to transfer into the LiDAR-only detector"),
+        Row("LiDAR only", "lidar_only", marks=("", _Y, "", ""), paper={"mAP": 60.1, "NDS": 62.6}),
+        Row("C+L, no interaction", "cl_volume_no_mmim", marks=(_Y, _Y, "", ""), paper={"mAP": 60.7, "NDS": 63.1}),
+        Row("C+L, BEV", "cl_bev", marks=(_Y, _Y, _Y, ""), paper={"mAP": 62.0, "NDS": 64.3}),
+        Row("C+L, 3-D volume (UniM2AE)", "unim2ae", marks=(_Y, _Y, "", _Y), paper={"mAP": 62.8, "NDS": 65.2}),
+    ),
+    claims=(
+        Claim("LiDAR-only pre-training > scratch (NDS)", "lidar_only", "scratch"),
+        Claim("C+L pre-training > LiDAR-only (NDS)", "cl_volume_no_mmim", "lidar_only"),
+        Claim("MMIM in the volume > no interaction (NDS)", "unim2ae", "cl_volume_no_mmim"),
+        Claim("3-D volume > BEV interaction space (NDS)", "unim2ae", "cl_bev"),
+        Claim("UniM2AE > scratch (NDS)", "unim2ae", "scratch"),
+    ),
+)
+
+MASKING_RATIO = Table(
+    name="masking_ratio",
+    title="Masking ratio of the pre-training (paper Table: masking ratio)",
+    task="detection",
+    note="Paper: C+L detection; here the LiDAR-only detector.",
+    layout=("Camera", "LiDAR"),
+    metrics=("mAP", "NDS"),
+    rows=(
+        Row("60/60", "mask_60_60", marks=("60 %", "60 %"), paper={"mAP": 63.6, "NDS": 66.5}),
+        Row("70/70", "mask_70_70", marks=("70 %", "70 %"), paper={"mAP": 64.2, "NDS": 67.3}),
+        Row("75/70", "unim2ae", marks=("75 %", "70 %"), paper={"mAP": 64.5, "NDS": 67.3}),
+        Row("80/80", "mask_80_80", marks=("80 %", "80 %"), paper={"mAP": 63.3, "NDS": 66.4}),
+    ),
+    claims=(
+        Claim("masks 75/70 > 60/60 (NDS)", "unim2ae", "mask_60_60"),
+        Claim("masks 75/70 > 80/80 (NDS)", "unim2ae", "mask_80_80"),
+    ),
+)
+
+Z_LAYERS = Table(
+    name="z_layers",
+    title="Layers of the volume along z (paper Table: z layers)",
+    task="detection",
+    note="Paper: C+L detection (and FLOPs / GPU memory, not measured here); here the LiDAR-only detector. "
+         "1 z layer is the BEV variant of the module ablation.",
+    layout=("Z-layers",),
+    metrics=("NDS", "mAP"),
+    rows=(
+        Row("1", "cl_bev", marks=("1",), paper={"NDS": 56.6, "mAP": 54.9}),
+        Row("2", "unim2ae", marks=("2",), paper={"NDS": 58.3, "mAP": 55.0}),
+        Row("4", "z4", marks=("4",), paper={"NDS": 58.2, "mAP": 55.0}),
+        Row("8", "z8", marks=("8",), paper={"NDS": 58.4, "mAP": 55.0}),
+    ),
+    claims=(Claim("2 z layers > 1 (BEV) (NDS)", "unim2ae", "cl_bev"),),
+)
+
+TABLES: dict[str, Table] = {t.name: t for t in (DETECTION, DATA_EFFICIENCY, MODULE_ABLATION, MASKING_RATIO, Z_LAYERS)}
+
+
+def table(name: str) -> Table:
+    if name not in TABLES:
+        raise ValueError(f"unknown table {name!r}; known: {', '.join(TABLES)}")
+    return TABLES[name]

@@ -1,0 +1,54 @@
+"""Pre-training variants: each one the paper's ablation switch as dotted overrides of ``unim2ae pretrain``.
+
+A variant is a pre-training run of its own (one run directory, ``OUT/pretrain/<name>``). Two rows of two
+tables that name the same variant (the default UniM2AE is also the 75/70 masking row and the 2-z-layer row;
+the BEV variant is also the 1-z-layer row) share that run. ``scratch`` is no pre-training at all.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Variant:
+    """Attributes:
+        name: run-directory name and the ``variant`` column of ``results.csv``.
+        label: how the report names it.
+        overrides: dotted overrides of the pre-training preset (``model.modalities=lidar`` ...); ``()`` = the preset.
+        pretrained: False only for ``scratch`` (the detector starts from its initialisation).
+        has_lidar: whether the pre-training has a LiDAR encoder (the LiDAR detector transfers only that).
+    """
+
+    name: str
+    label: str
+    overrides: tuple[str, ...] = ()
+    pretrained: bool = True
+    has_lidar: bool = True
+
+
+def _mask(camera: float, lidar: float) -> tuple[str, ...]:
+    return (f"model.camera.mask_ratio={camera}", f"model.lidar.mask_ratio={lidar}")
+
+
+VARIANTS: dict[str, Variant] = {v.name: v for v in (
+    Variant("scratch", "Random (scratch)", pretrained=False),
+    Variant("lidar_only", "LiDAR-only pre-training", ("model.modalities=lidar",)),
+    Variant("camera_only", "camera-only pre-training", ("model.modalities=camera",), has_lidar=False),
+    Variant("cl_bev", "C+L, BEV interaction space (1 z layer)",
+            ("model.fusion.volume_z=1", "model.fusion.camera_grid_scale=[2,2,1]")),
+    Variant("cl_volume_no_mmim", "C+L, 3-D volume without MMIM", ("model.fusion.mmim=false",)),
+    Variant("unim2ae", "UniM2AE (C+L, 3-D volume, MMIM; masks 75/70, 2 z layers)"),
+    Variant("mask_60_60", "UniM2AE, masks C 60 % / L 60 %", _mask(0.6, 0.6)),
+    Variant("mask_70_70", "UniM2AE, masks C 70 % / L 70 %", _mask(0.7, 0.7)),
+    Variant("mask_80_80", "UniM2AE, masks C 80 % / L 80 %", _mask(0.8, 0.8)),
+    Variant("z4", "UniM2AE, 4 z layers", ("model.fusion.volume_z=4",)),
+    Variant("z8", "UniM2AE, 8 z layers", ("model.fusion.volume_z=8",)),
+)}
+
+
+def variant(name: str) -> Variant:
+    """The variant ``name``; an unknown name is a ``ValueError`` listing the known ones."""
+    if name not in VARIANTS:
+        raise ValueError(f"unknown pre-training variant {name!r}; known: {', '.join(VARIANTS)}")
+    return VARIANTS[name]
