@@ -191,3 +191,19 @@ def test_bad_config_and_inputs_raise():
         model(feats[:, :, :3], l2i)
     with pytest.raises(ValueError, match="lidar2img"):
         model(feats, l2i[:, :1])
+
+
+def test_forward_equals_pooling_the_materialised_outer_product():
+    from unim2ae.downstream.camera.bev_pool import bev_pool_fast, frustum_cells
+    from unim2ae.downstream.camera.frustum import frustum, frustum_to_lidar
+
+    cfg = LSSConfig.tiny()
+    model = DepthLSSTransform(cfg).eval()
+    feats, xyz, b, l2i = _tiny_batch(cfg)
+    with torch.no_grad():
+        got = model(feats, xyz, b, l2i)
+        depth, ctx = model.depth_and_context(feats, sparse_depth_image(xyz, b, l2i, cfg.image_size))
+        cells = frustum_cells(frustum_to_lidar(frustum(cfg.image_size, cfg.feature_size, cfg.dbound), l2i), cfg.grid)
+        want = bev_pool_fast(depth[..., None] * ctx[:, :, None], cells, cfg.grid)
+    assert bool((cells >= 0).any()) and float(want.abs().sum()) > 0
+    torch.testing.assert_close(got, want)

@@ -7,7 +7,8 @@ product is never materialised whole). Then the optional ``downsample 2`` stack.
 
 :class:`LiftSplat` holds what LSS and DepthLSS share (frustum, geometry, pooling, downsample). Parameter names
 follow the official module (``depthnet.*``, ``downsample.*``); the official frustum is a frozen ``nn.Parameter``
-in the state dict, here a non-persistent buffer (rebuilt from the config).
+in the state dict, here it is rebuilt from the config on each call (fp32 even after ``module.half()``, and
+~1 M floats: cheap).
 
 Axis names: ``B`` batch, ``N`` cameras, ``D`` depth bins, ``C`` channels, ``fH, fW`` feature rows / columns,
 ``X, Y, Z`` grid cells (x-major).
@@ -53,7 +54,6 @@ class LiftSplat(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.grid = cfg.grid
-        self.register_buffer("frustum", frustum(cfg.image_size, cfg.feature_size, cfg.dbound), persistent=False)
         self.downsample = downsample_stack(cfg.bev_channels, cfg.downsample, 3 if cfg.keep_z else 2, cfg.bn_momentum)
 
     def _check_features(self, features: torch.Tensor, lidar2img: torch.Tensor) -> None:
@@ -68,7 +68,8 @@ class LiftSplat(nn.Module):
     def cells(self, lidar2img: torch.Tensor) -> torch.Tensor:
         """``lidar2img (B, N, 4, 4)`` -> ``(B, N, D, fH, fW)`` int64 grid cell of every frustum point (-1: dropped)."""
         with torch.no_grad():
-            return frustum_cells(frustum_to_lidar(self.frustum, lidar2img), self.grid)
+            uvd = frustum(self.cfg.image_size, self.cfg.feature_size, self.cfg.dbound, device=lidar2img.device)
+            return frustum_cells(frustum_to_lidar(uvd, lidar2img), self.grid)
 
     def splat(self, depth: torch.Tensor, context: torch.Tensor, lidar2img: torch.Tensor) -> torch.Tensor:
         """``depth (B, N, D, fH, fW)``, ``context (B, N, fH, fW, C)`` -> ``[B, Z * C, X, Y]`` or ``[B, C, X, Y, Z]``
