@@ -12,69 +12,13 @@ import dataclasses
 
 import pytest
 import torch
-from interop_mirror import DynamicVFE, SSTv2, randomized
-from torch import nn
+from interop_mirror import DynamicVFE, MicrosoftSwin, MMIMEncoder, SSTv2, official_convert, randomized
 
 from unim2ae.downstream.detection.model import Detector, DetectorConfig, with_camera
 from unim2ae.downstream.interop import official_pretrain_export_to_ours
 from unim2ae.downstream.interop.convert import PRETRAIN_PREFIXES
 from unim2ae.models.unim2ae import UniM2AE
 from unim2ae.presets import tiny
-
-
-class MicrosoftSwin(nn.Module):
-    """The pre-training Swin's names (``Pretrain/mmdet3d/models/backbones/swin.py``: Microsoft layout, with the
-    ``relative_position_index`` buffer)."""
-
-    def __init__(self, cfg):
-        super().__init__()
-        w, C = cfg.window_size, cfg.embed_dim
-        self.patch_embed = nn.Module()
-        self.patch_embed.proj = nn.Conv2d(cfg.in_chans, C, cfg.patch_size, cfg.patch_size)
-        self.patch_embed.norm = nn.LayerNorm(C)
-        self.layers = nn.ModuleList()
-        for i, (depth, heads) in enumerate(zip(cfg.depths, cfg.num_heads)):
-            d = C * 2**i
-            stage = nn.Module()
-            stage.blocks = nn.ModuleList()
-            for _ in range(depth):
-                b = nn.Module()
-                b.norm1, b.norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
-                b.attn = nn.Module()
-                b.attn.relative_position_bias_table = nn.Parameter(torch.zeros((2 * w - 1) ** 2, heads))
-                b.attn.register_buffer("relative_position_index", torch.zeros(w * w, w * w, dtype=torch.long))
-                b.attn.qkv, b.attn.proj = nn.Linear(d, 3 * d), nn.Linear(d, d)
-                b.mlp = nn.Module()
-                b.mlp.fc1, b.mlp.fc2 = nn.Linear(d, int(d * cfg.mlp_ratio)), nn.Linear(int(d * cfg.mlp_ratio), d)
-                stage.blocks.append(b)
-            if i < len(cfg.depths) - 1:
-                stage.downsample = nn.Module()
-                stage.downsample.reduction = nn.Linear(4 * d, 2 * d, bias=False)
-                stage.downsample.norm = nn.LayerNorm(4 * d)
-            self.layers.append(stage)
-        self.norm = nn.LayerNorm(C * 2 ** (len(cfg.depths) - 1))
-
-
-class MMIMEncoder(nn.Module):
-    """mmcv DetrTransformerEncoder of BaseTransformerLayers with MultiScaleDeformableAttention3D."""
-
-    def __init__(self, f, levels: int):
-        super().__init__()
-        d, H, P = f.volume_dim, f.mmim_heads, f.mmim_points
-        self.layers = nn.ModuleList()
-        for _ in range(f.mmim_layers):
-            layer = nn.Module()
-            attn = nn.Module()
-            attn.sampling_offsets = nn.Linear(d, H * levels * P * 3)
-            attn.attention_weights = nn.Linear(d, H * levels * P)
-            attn.value_proj, attn.output_proj = nn.Linear(d, d), nn.Linear(d, d)
-            layer.attentions = nn.ModuleList([attn])
-            ffn = nn.Module()
-            ffn.layers = nn.Sequential(nn.Sequential(nn.Linear(d, f.mmim_ffn_dim), nn.ReLU()),
-                                       nn.Linear(f.mmim_ffn_dim, d))
-            layer.ffns = nn.ModuleList([ffn])
-            layer.norms = nn.ModuleList([nn.LayerNorm(d), nn.LayerNorm(d)])
-            self.layers.append(layer)
 
 
 def official_pretraining_state_dict(cfg) -> dict[str, torch.Tensor]:
@@ -91,26 +35,6 @@ def official_pretraining_state_dict(cfg) -> dict[str, torch.Tensor]:
     sd["neck.block_list.0.encoder_list.0.linear1.weight"] = torch.zeros(lc.ffn_dim, lc.d_model)  # the SST decoder
     sd["camera_encoder.backbone.mask_token"] = torch.zeros(1, 1, cfg.camera.embed_dim)
     return randomized(sd)
-
-
-def official_convert(pre: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """What ``convert.py`` does (official-unim2ae §9.1), written out: prefixes, ``layers.`` -> ``stages.``,
-    ``.attn.`` -> ``.attn.w_msa.``, ``patch_embed.proj`` -> ``projection``, ``mlp.fc1/fc2`` -> ``ffn.layers.0.0/1``;
-    PatchMerging tensors copied as they are."""
-    out = {}
-    for k, v in pre.items():
-        if k.startswith(("backbone.block_list", "voxel_encoder.")):
-            out["encoders.lidar." + k] = v
-        elif k.startswith("camera_encoder.backbone.encoder."):
-            key = k.removeprefix("camera_encoder.backbone.encoder.")
-            if key.startswith("layers."):
-                key = "stages." + key.removeprefix("layers.").replace(".attn.", ".attn.w_msa.")
-            key = key.replace("patch_embed.proj.", "patch_embed.projection.")
-            key = key.replace("mlp.fc1.", "ffn.layers.0.0.").replace("mlp.fc2.", "ffn.layers.1.")
-            out["encoders.camera.backbone." + key] = v
-        elif k.startswith("fusion_module.fusion_encoder."):
-            out["fuser." + k.removeprefix("fusion_module.fusion_encoder.")] = v
-    return out
 
 
 @pytest.fixture(scope="module")

@@ -1,9 +1,11 @@
 """Official checkpoints -> our names: the fine-tuned detectors and the pre-training export, plus a file loader.
 
 - :func:`official_detector_state_dict_to_ours`: a TransFusion-L-SST / BEVFusion-SST checkpoint (mmdet3d 0.x names,
-  ``encoders.lidar.*``, ``decoder.*``, ``heads.object.*``) into a :class:`~unim2ae.downstream.detection.model.
-  Detector`, the box code converted to ours. A BEVFusion-SST checkpoint's camera and fuser tensors have no
-  place in the LiDAR-only detector and are reported unmapped.
+  ``encoders.lidar.*``, ``decoder.*``, ``heads.object.*``) into a
+  :class:`~unim2ae.downstream.detection.model.Detector`, the box code converted to ours. Into a fusion detector the
+  fine-tuned Swin maps too (PatchMerging reordered from mmdet's Unfold order); its camera neck, view transform and
+  fuser are not mapped yet (reported unmapped / missing). Into the LiDAR-only detector a BEVFusion-SST
+  checkpoint's camera and fuser are reported unmapped.
 - :func:`official_pretrain_export_to_ours`: the official ``convert.py`` output (``encoders.lidar.{voxel_encoder,
   backbone}``, ``encoders.camera.backbone`` in mmdet Swin names, ``fuser``) into the names of
   :class:`~unim2ae.models.unim2ae.UniM2AE` and of our export (``lidar.vfe``, ``lidar.encoder``, ``camera``,
@@ -41,9 +43,14 @@ PRETRAIN_PREFIXES: tuple[str, ...] = ("lidar.vfe.", "lidar.encoder.", "camera.",
 PRETRAIN_NEVER_EXPORTED: tuple[str, ...] = ("mmim.level_encoding.weight",)
 
 
-def detector_rules() -> tuple[KeyRule, ...]:
-    """TransFusion-L-SST: VFE + SST blocks, attached convs, SECOND + SECONDFPN, TransFusion head."""
-    return lidar_encoder_rules() + attached_conv_rules() + bev_decoder_rules() + transfusion_head_rules()
+def detector_rules(swin_stages: int | None = None) -> tuple[KeyRule, ...]:
+    """TransFusion-L-SST: VFE + SST blocks, attached convs, SECOND + SECONDFPN, TransFusion head; with
+    ``swin_stages`` also the fine-tuned mmdet Swin of a fusion detector (its PatchMerging tensors were trained in
+    mmdet's Unfold order and are reordered to ours)."""
+    rules = lidar_encoder_rules() + attached_conv_rules() + bev_decoder_rules() + transfusion_head_rules()
+    if swin_stages is not None:
+        rules += mmdet_swin_rules("encoders.camera.backbone.", "camera.", swin_stages, unfold_order=True)
+    return rules
 
 
 def pretrain_export_rules(swin_stages: int = 4) -> tuple[KeyRule, ...]:
@@ -62,7 +69,7 @@ def _check_class_order() -> None:
 def official_detector_state_dict_to_ours(
     sd: Mapping[str, torch.Tensor], model: nn.Module, source: str = "<state_dict>"
 ) -> tuple[dict[str, torch.Tensor], InteropReport]:
-    """Map an official fine-tuned detector's state_dict onto ``model`` (a ``Detector``).
+    """Map an official fine-tuned detector's state_dict onto ``model`` (a :class:`Detector`).
 
     Args:
         sd: official tensors (``{"state_dict": ...}`` already unwrapped); model: gives our names and shapes.
@@ -73,7 +80,9 @@ def official_detector_state_dict_to_ours(
         InteropError: a mapped tensor's shape differs from ours (message names both keys), or a key is ambiguous.
     """
     _check_class_order()
-    return report_against(apply_rules(sd, detector_rules()), model.state_dict(), source, DETECTOR_LAYOUT)
+    camera = getattr(model, "camera", None)
+    rules = detector_rules(camera.cfg.num_stages if camera is not None else None)
+    return report_against(apply_rules(sd, rules), model.state_dict(), source, DETECTOR_LAYOUT)
 
 
 def official_pretrain_export_to_ours(
