@@ -111,3 +111,31 @@ def test_finetune_bad_inputs_are_refused(det_root, encoders, tmp_path, capsys):
     assert main(["finetune", "--task", "detection", "--data", str(det_root), "--preset", "paper", "--init", "none",
                  "--out", str(tmp_path / "p"), "--steps", "1"]) == 2
     assert "build-gt-database" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_two_stage_fusion_recipe_through_the_cli(det_root, encoders, tmp_path, capsys):
+    """Stage 1: the LiDAR-only detector; stage 2: UniM2AE w/MMIM from it plus the pre-trained Swin and MMIM."""
+    common = ["--task", "detection", "--data", str(det_root), "--preset", "tiny", "--steps", "1", "--batch-size", "1",
+              "--train.progress", "false"]
+    stage1 = tmp_path / "stage1"
+    assert main(["finetune", *common, "--init", str(encoders), "--out", str(stage1)]) == 0
+    run = tmp_path / "stage2"
+    capsys.readouterr()
+    assert main(["finetune", *common, "--modalities", "both", "--fuser", "mmim", "--init", f"stage1={stage1}",
+                 "--init", f"encoders={encoders}", "--out", str(run)]) == 0
+    printed = capsys.readouterr().out
+    assert "init stage1 from stage-1 detector" in printed and "init encoders from export" in printed
+    assert "camera + lidar, mmim fuser" in printed
+    init = json.loads((run / "init.json").read_text())
+    assert set(init) == {"stage1", "encoders"}
+    assert {k.split(".")[0] for k in init["encoders"]["loaded"]} == {"camera", "mmim"}
+    assert init["stage1"]["skipped"] == [f"attached.convs.{i}.0.weight" for i in range(3)]
+    cfg = frc.load(run / "config.yaml")
+    assert cfg.model.modalities == "both" and cfg.model.fuser == "mmim" and cfg.data.load_images
+    recs = [r for r in read_metrics(run) if "loss" in r]
+    assert len(recs) == 1 and math.isfinite(recs[0]["loss"])
+    # --fuser without --modalities both, and stage1 for a LiDAR-only run, are refused
+    assert main(["finetune", *common, "--fuser", "mmim", "--init", "none", "--out", str(tmp_path / "x")]) == 2
+    assert main(["finetune", *common, "--init", f"stage1={stage1}", "--out", str(tmp_path / "y")]) == 2
+    assert "second stage" in capsys.readouterr().out
