@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from unim2ae.downstream.camera import DepthLSSTransform, LSSConfig, LSSTransform, sparse_depth_image
-from unim2ae.downstream.camera.frustum import depth_bins
+from unim2ae.downstream.camera.bev_pool import bev_pool_fast, frustum_cells
+from unim2ae.downstream.camera.frustum import depth_bins, frustum, frustum_to_lidar
 from unim2ae.downstream.camera.lss import LiftSplat
 
 
@@ -194,9 +195,6 @@ def test_bad_config_and_inputs_raise():
 
 
 def test_forward_equals_pooling_the_materialised_outer_product():
-    from unim2ae.downstream.camera.bev_pool import bev_pool_fast, frustum_cells
-    from unim2ae.downstream.camera.frustum import frustum, frustum_to_lidar
-
     cfg = LSSConfig.tiny()
     model = DepthLSSTransform(cfg).eval()
     feats, xyz, b, l2i = _tiny_batch(cfg)
