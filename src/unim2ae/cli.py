@@ -18,6 +18,7 @@ COMMANDS: dict[str, str] = {
     "evaluate": "evaluate",
     "export": "export",
     "finetune": "finetune",
+    "import-official": "import_official",
     "make-demo-data": "make_demo_data",
     "pretrain": "pretrain",
     "reproduce": "reproduce",
