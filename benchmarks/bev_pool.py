@@ -11,7 +11,7 @@ materialised ``[B, N, D, fH, fW, C]`` product (no dense reference there: it woul
 Peak memory: CUDA ``max_memory_allocated``; CPU the process high-water mark (VmHWM, reset between methods
 through ``/proc/self/clear_refs``) above the RSS before the call.
 
-    python benchmarks/bev_pool.py
+    python benchmarks/bev_pool.py                 # CPU, one thread
     python benchmarks/bev_pool.py --paper --device cuda --repeats 10
 """
 
@@ -109,8 +109,11 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--loop-points", type=int, default=20000, help="points timed in the per-point loop")
     p.add_argument("--paper", action="store_true", help="also the official size (fused vs materialised)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="CPU intra-op threads (1: on a shared machine more threads spin and time 20x worse)")
     args = p.parse_args()
     dev = args.device
+    torch.set_num_threads(args.threads)
     print(f"device: {dev}; threads {torch.get_num_threads()}")
 
     grid = VoxelGrid((-54.0, -54.0, -10.0, 54.0, 54.0, 10.0), (1.2, 1.2, 20.0))
