@@ -90,6 +90,13 @@ def run_state(run_dir: Path, target_steps: int = 0) -> str:
     return "complete" if done and done[-1]["step"] == step else "partial"
 
 
+def eval_is_fresh(run_dir: Path, eval_dir: Path) -> bool:
+    """Whether ``eval_dir`` holds metrics written after the run's newest checkpoint."""
+    summary = Path(eval_dir) / "metrics_summary.json"
+    latest = latest_checkpoint(Path(run_dir) / "checkpoints")
+    return latest is not None and summary.is_file() and summary.stat().st_mtime >= latest.stat().st_mtime
+
+
 def training_records(run_dir: Path) -> list[dict]:
     """The step records (``loss``, ``step_s`` ...) of a run, the last one per step (a resumed run may repeat)."""
     by = {}
@@ -160,7 +167,11 @@ class Reproduction:
                *(["--batch-size", str(b.batch_size)] if b.batch_size else []),
                *(f"--{o}" for o in (*b.pretrain_overrides, *v.overrides)), "--train.progress=false"]
         self._train("pretrain", run, new, self._length(b.pretrain_steps), b.pretrain_steps)
+        state = self.actions[-1][1]
         export = self.export_path(name)
+        if state != "complete" and not b.in_process:  # the commands go on to export the run they train
+            self.commands.append(f"python -m unim2ae export --checkpoint {run} --out {export}")
+            return export
         step = checkpoint_step(run)
         manifest = export.with_suffix(".json")
         fresh = manifest.is_file() and json.loads(manifest.read_text()).get("info", {}).get("step") == step
@@ -185,19 +196,21 @@ class Reproduction:
                                  seed=job.seed, gt_database=self.gt_database)
         new += [*(["--batch-size", str(b.batch_size)] if b.batch_size else []),
                 *(f"--{o}" for o in b.finetune_overrides), "--train.progress=false"]
-        self._train("finetune", run, new, self._length(b.finetune_steps, b.finetune_epochs), b.finetune_steps)
+        state = self._train("finetune", run, new, self._length(b.finetune_steps, b.finetune_epochs), b.finetune_steps)
+        eval_dir = run / "eval"
+        if state != "complete" and not b.in_process:  # the commands go on to evaluate the run they train
+            argv = ["evaluate", *task.evaluate_args(run, self.val, eval_dir)]
+            self.commands.append(f"python -m unim2ae {' '.join(argv)}")
+            return None
         step = checkpoint_step(run)
         if step is None or run_state(run, b.finetune_steps) != "complete":
             return None
-        eval_dir = run / "eval"
-        stamp = eval_dir / "checkpoint_step.txt"
-        if not (stamp.is_file() and stamp.read_text().strip() == str(step)):
+        if not eval_is_fresh(run, eval_dir):
             argv = ["evaluate", *task.evaluate_args(run, self.val, eval_dir)]
             if not b.in_process:
-                self.commands.append(f"python -m unim2ae {' '.join(argv)} && echo {step} > {stamp}")
+                self.commands.append(f"python -m unim2ae {' '.join(argv)}")
                 return None
             self._main(argv, f"evaluate {run}")
-            stamp.write_text(f"{step}\n")
         return task.read_metrics(eval_dir)
 
     # -- the whole plan

@@ -1,0 +1,62 @@
+"""The claim lines: computed from results.csv rows, paired by seed; holds / does not hold / not enough seeds."""
+
+from __future__ import annotations
+
+import pytest
+
+from unim2ae.experiments.claims import judge, paired_differences
+from unim2ae.experiments.report import read_results, write_results
+from unim2ae.experiments.tables import Claim
+
+CLAIM = Claim("pre-trained > scratch at 20 % labels", "unim2ae", "scratch", "NDS", 0.2)
+
+
+def _rows(pairs, fraction=0.2, task="detection"):
+    rows = []
+    for seed, (pre, scratch) in enumerate(pairs):
+        for v, nds in (("unim2ae", pre), ("scratch", scratch)):
+            rows.append({"run": f"{task}/{v}/f{round(fraction * 100):03d}/seed{seed}", "task": task, "variant": v,
+                         "fraction": fraction, "seed": seed, "NDS": nds, "mAP": 0.0})
+    return rows
+
+
+def test_claim_holds_when_every_seed_gains(tmp_path):
+    path = tmp_path / "results.csv"
+    write_results(path, _rows([(12.0, 9.0), (11.0, 8.5), (13.0, 9.5)]))
+    v = judge(CLAIM, read_results(path), "detection")  # through the CSV, as the report does
+    assert v.status == "holds"
+    assert v.diffs == pytest.approx((3.0, 2.5, 3.5))
+    assert v.mean == pytest.approx(3.0) and v.std == pytest.approx(0.5)
+    assert v.line == "pre-trained > scratch at 20 % labels: holds, +3.0 \u00b1 0.5 NDS over 3 seeds"
+
+
+def test_claim_does_not_hold_reversed_or_within_noise():
+    reversed_ = judge(CLAIM, _rows([(8.0, 9.0), (7.5, 9.0), (8.2, 9.1)]), "detection")
+    assert reversed_.status == "does not hold" and "reversed" in reversed_.line and reversed_.mean < 0
+    noisy = judge(CLAIM, _rows([(10.0, 9.0), (8.0, 9.5), (11.0, 9.6)]), "detection")  # mean +0.3, std 1.6
+    assert noisy.status == "does not hold" and "within seed noise" in noisy.line
+    assert "does not hold at this scale" in noisy.line
+
+
+def test_claim_needs_two_paired_seeds():
+    one = judge(CLAIM, _rows([(12.0, 9.0)]), "detection")
+    assert one.status == "not enough seeds" and "+3.0 NDS over 1 seed" in one.line
+    # seeds pair only with the same seed: scratch seed 1 without its pre-trained twin does not count
+    rows = _rows([(12.0, 9.0)]) + [{"task": "detection", "variant": "scratch", "fraction": 0.2, "seed": 1, "NDS": 1.0}]
+    assert paired_differences(CLAIM, rows, "detection") == (3.0,)
+
+
+def test_claim_ignores_other_fractions_tasks_and_missing_values():
+    rows = _rows([(12.0, 9.0), (11.0, 8.0)], fraction=1.0) + _rows([(12.0, 9.0), (11.0, 8.0)], task="segmentation")
+    assert judge(CLAIM, rows, "detection").status == "not run"
+    rows = _rows([(12.0, 9.0), (float("nan"), 8.0)])
+    assert judge(CLAIM, rows, "detection").status == "not enough seeds"
+
+
+def test_results_csv_merges_by_run(tmp_path):
+    path = tmp_path / "results.csv"
+    write_results(path, _rows([(12.0, 9.0)]))
+    merged = write_results(path, _rows([(20.0, 9.0), (1.0, 2.0)]))
+    assert len(merged) == 4
+    back = {r["run"]: r for r in read_results(path)}
+    assert back["detection/unim2ae/f020/seed0"]["NDS"] == 20.0 and back["detection/scratch/f020/seed1"]["seed"] == 1

@@ -1,0 +1,50 @@
+"""The plan of a reproduction: de-duplicated variants and jobs, the same schedule for every variant of a table."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from unim2ae.experiments.budgets import ALL_TABLES, BUDGETS
+from unim2ae.experiments.runner import ReproduceError, check_budget_folder, make_plan, run_state
+from unim2ae.experiments.tables import TABLES
+from unim2ae.experiments.variants import VARIANTS
+
+
+def test_every_table_row_names_a_variant_and_a_budget_fraction():
+    for t in TABLES.values():
+        assert t.claims, t.name
+        for row in t.rows:
+            assert row.variant in VARIANTS and row.fraction in BUDGETS["full"].fractions
+            assert len(row.marks) == len(t.layout), (t.name, row.label)
+            assert set(row.paper) <= set(t.metrics)
+        for c in t.claims:
+            assert {c.better, c.worse} <= {r.variant for r in t.runnable_rows}, c.text
+
+
+def test_smoke_plan_shares_runs_between_tables():
+    plan = make_plan(BUDGETS["smoke"], ALL_TABLES, seeds=1)
+    # unim2ae is also the 75/70 masking row and the 2-z row; cl_bev is also the 1-z row; camera-only transfers nothing
+    assert sorted(plan.pretrain) == sorted(set(VARIANTS) - {"scratch", "camera_only"})
+    assert len(plan.finetune) == len(set(plan.finetune)) == 12  # 10 variants + scratch at 100 %, + 2 at 20 %
+    assert {j.fraction for j in plan.finetune} == {0.2, 1.0}
+
+
+def test_cpu_default_plan_is_seeds_times_fractions():
+    plan = make_plan(BUDGETS["cpu"], BUDGETS["cpu"].default_tables, seeds=3)
+    assert plan.pretrain == ("unim2ae",)
+    assert len(plan.finetune) == 2 * 5 * 3
+    assert {j.seed for j in plan.finetune} == {0, 1, 2}
+
+
+def test_budget_folder_refuses_another_budget(tmp_path):
+    check_budget_folder(tmp_path, BUDGETS["smoke"])
+    check_budget_folder(tmp_path, BUDGETS["smoke"])  # the same budget again is fine
+    assert json.loads((tmp_path / "budget.json").read_text())["name"] == "smoke"
+    with pytest.raises(ReproduceError, match="another --out"):
+        check_budget_folder(tmp_path, BUDGETS["cpu"])
+
+
+def test_run_state_of_an_empty_folder_is_new(tmp_path):
+    assert run_state(tmp_path / "nothing") == "new"

@@ -1,0 +1,84 @@
+"""``unim2ae reproduce --budget smoke`` end to end on a tiny synthetic world; a rerun skips every finished run;
+an interrupted fine-tuning run is resumed (not restarted) and lands on the same losses."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import shutil
+
+import pytest
+
+from unim2ae.cli import main
+from unim2ae.experiments.budgets import BUDGETS
+from unim2ae.experiments.pipeline import reproduce
+from unim2ae.experiments.runner import FinetuneJob, Reproduction, checkpoint_step, training_records
+from unim2ae.experiments.tables import TABLES
+from unim2ae.experiments.tasks import TASKS
+from unim2ae.experiments.world import sources
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce") / "smoke"
+    assert main(["reproduce", "--budget", "smoke", "--out", str(out)]) == 0
+    return out
+
+
+def _metrics_files(out):
+    return {p: p.read_bytes() for p in sorted(out.rglob("metrics.jsonl"))}
+
+
+@pytest.mark.slow
+def test_smoke_reports_every_table_from_complete_rows(smoke):
+    text = (smoke / "report.md").read_text()
+    for t in TABLES.values():
+        assert t.title in text, t.name
+        for c in t.claims:
+            assert c.text in text
+    assert "budget: **smoke**" in text and "seeds: 1" in text and "wall time" in text
+    assert "n/a: no LiDAR encoder" in text  # camera-only pre-training cannot feed the LiDAR detector
+    for png in ("data_efficiency.png", "curves_detection.png", "curves_pretrain.png"):
+        assert (smoke / png).stat().st_size > 5_000 and f"]({png})" in text
+    with open(smoke / "results.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 12
+    for r in rows:
+        assert r["task"] == "detection" and r["seed"] == "0" and float(r["fraction"]) in (0.2, 1.0)
+        for m in TASKS["detection"].metrics:
+            assert r[m] != "" and 0.0 <= float(r[m]) <= 100.0, (r["run"], m)
+        assert int(r["finetune_steps"]) == 1
+        assert int(r["pretrain_steps"]) == (0 if r["variant"] == "scratch" else 1)
+    # the claims are computed (one seed: never a verdict)
+    assert "not enough seeds" in text and "holds," not in text
+
+
+@pytest.mark.slow
+def test_smoke_rerun_skips_every_finished_run(smoke):
+    before = _metrics_files(smoke)
+    outcome = reproduce("smoke", smoke, log=lambda _: None)
+    assert outcome.actions and {state for _, state in outcome.actions} == {"complete"}
+    assert _metrics_files(smoke) == before  # no new step anywhere
+    assert len(outcome.rows) == 12 and outcome.commands == ()
+
+
+@pytest.mark.slow
+def test_interrupted_finetuning_is_resumed(smoke, tmp_path):
+    budget = dataclasses.replace(BUDGETS["smoke"], finetune_steps=2)
+    train, val = sources(budget, tmp_path, str(smoke / "data"), log=lambda _: None)
+    job = FinetuneJob("detection", "scratch", 1.0, 0)
+    first = Reproduction(budget, tmp_path, train, val, log=lambda _: None)
+    metrics = first.ensure_finetune(job)
+    run = first.finetune_dir(job)
+    assert metrics is not None and checkpoint_step(run) == 2 and first.actions == [(job.rel_dir, "new")]
+    losses = {r["step"]: r["loss"] for r in training_records(run)}
+    shutil.rmtree(run / "checkpoints" / "step_00000002")  # as if killed between the two checkpoints
+
+    again = Reproduction(budget, tmp_path, train, val, log=lambda _: None)
+    assert again.ensure_finetune(job) is not None
+    assert again.actions == [(job.rel_dir, "partial")]
+    assert checkpoint_step(run) == 2
+    assert {r["step"]: r["loss"] for r in training_records(run)} == losses  # exact resume, not a restart
+    from unim2ae.train.logging import read_metrics
+
+    assert [r["step"] for r in read_metrics(run) if r.get("event") == "resume"] == [1]
