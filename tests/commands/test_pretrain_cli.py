@@ -29,6 +29,7 @@ def _losses(run):
     return {r["step"]: r["loss"] for r in read_metrics(run) if "loss" in r}
 
 
+@pytest.mark.slow
 def test_pretrain_resume_visualize_export(demo_root, tmp_path):
     run = tmp_path / "run"
     args = ["pretrain", "--data", str(demo_root), "--preset", "tiny", "--out", str(run), "--steps", "2",
@@ -88,7 +89,7 @@ def test_bad_override_and_missing_resume_are_clear_errors(demo_root, tmp_path, c
     assert main(["pretrain", "--resume", str(tmp_path / "nothing")]) == 2
 
 
-
+@pytest.mark.slow
 def test_cli_run_killed_inside_a_checkpoint_write_resumes_exactly(demo_root, tmp_path):
     import os
     import signal
