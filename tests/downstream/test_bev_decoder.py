@@ -6,6 +6,7 @@ import pytest
 import torch
 from torch import nn
 
+from unim2ae import debug
 from unim2ae.downstream.bev import (
     SECONDFPN,
     AttachedConvs,
@@ -46,7 +47,7 @@ def test_tokens_to_volume_and_the_bev_form_refuses_z_layers():
     assert float(vol.abs().sum()) == 15.0
     with pytest.raises(ValueError, match="one z layer"):
         tokens_to_bev(feats, coords_bzyx, (4, 3, 2), batch_size=1)
-    with pytest.raises(ValueError):
+    with debug.checks(), pytest.raises(ValueError, match="outside"):  # a host sync: checked under debug only
         tokens_to_bev(feats, torch.tensor([[0, 0, 3, 4]]), (4, 3, 1), batch_size=1)  # x outside the grid
 
 
