@@ -101,3 +101,44 @@ def test_fusion_presets_hold_the_official_schedules():
     assert conv.model.lidar.grid.grid_size == (720, 720, 1) and conv.model.vtransform.grid.grid_size == (720, 720, 1)
     assert mmim.model.lidar.grid.grid_size == (720, 720, 2) and mmim.model.vtransform.grid.grid_size == (720, 720, 2)
     assert mmim.model.vtransform.keep_z and mmim.model.vtransform.num_depth_bins == 118
+
+
+def test_swin_source_loads_microsoft_and_mmdet_layouts(tmp_path):
+    """--init swin=…: an ImageNet Swin (Microsoft names) lands as is; an mmdet one (nuImages detectors) is renamed
+    and its PatchMerging tensors reordered from mmdet's Unfold channel order."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent / "interop"))
+    from interop_mirror import MicrosoftSwin, official_convert, randomized
+
+    from unim2ae.downstream.interop.transforms import unfold_merge_to_ours
+
+    cfg = with_camera(DetectorConfig.tiny(), "conv")
+    microsoft = randomized(MicrosoftSwin(cfg.camera).state_dict(), seed=7)
+    path = tmp_path / "swin_imagenet.pth"
+    torch.save({"model": microsoft}, path)
+    model = Detector(cfg)
+    (report,) = load_sources(model, [f"swin={path}"], "both", "conv")
+    assert report.name == "swin" and report.kind == "microsoft Swin"
+    sd = model.state_dict()
+    for k in report.loaded:
+        assert torch.equal(sd[k], microsoft[k.removeprefix("camera.")]), k
+    # only the downstream out-norms of stages 1 and 2 are new (mmdet norm1 / norm2; norm3 is the Swin's norm)
+    assert report.missing == ("camera.norm1.bias", "camera.norm1.weight", "camera.norm2.bias", "camera.norm2.weight")
+    # the same Swin under mmdet names, as a nuImages detector stores it
+    mmdet = {k.replace("encoders.camera.backbone.", "backbone."): v
+             for k, v in official_convert({"camera_encoder.backbone.encoder." + k: v
+                                           for k, v in microsoft.items()}).items()}
+    mm_path = tmp_path / "swin_nuimages.pth"
+    torch.save({"state_dict": mmdet, "meta": {}}, mm_path)
+    model = Detector(cfg)
+    (report,) = load_sources(model, [f"swin={mm_path}"], "both", "conv")
+    assert report.kind == "mmdet Swin" and len(report.loaded) == 80  # all but the 5 derived index buffers
+    sd = model.state_dict()
+    red = "layers.0.downsample.reduction.weight"
+    assert torch.equal(sd[f"camera.{red}"], unfold_merge_to_ours(red, microsoft[red]))
+    qkv = "layers.0.blocks.0.attn.qkv.weight"
+    assert torch.equal(sd[f"camera.{qkv}"], microsoft[qkv])
+    with pytest.raises(InitError, match="no camera encoder"):
+        load_sources(Detector(DetectorConfig.tiny()), [f"swin={path}"], "lidar")

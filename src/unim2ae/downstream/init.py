@@ -6,6 +6,9 @@ Sources are named (``--init NAME=PATH``, a bare path meaning ``encoders``):
 - ``encoders``: the pre-training encoders — ``lidar.vfe.*`` / ``lidar.encoder.*``, and for the fusion detectors
   ``camera.*`` (Swin-T) and ``mmim.*`` (the MMIM detector). With a ``stage1`` source as well, only the camera and
   MMIM tensors come from here (official ``convert_stage2``: every key not under the LiDAR encoder).
+- ``swin``: an ImageNet / nuImages Swin-T checkpoint for the camera encoder, in the Microsoft, timm (>= 0.9) or mmdet
+  layout (mmdet's PatchMerging tensors are reordered from its Unfold channel order to ours); applied after
+  ``encoders``, so it replaces a pre-trained Swin.
 - ``stage1``: a LiDAR-only detection fine-tuning run or checkpoint: every tensor whose name and shape match
   (LiDAR encoder, attached convs, SECOND/FPN, head); tensors of another shape (the 2-D attached convs against the
   MMIM detector's 3-D ones) are skipped and reported, as the official ``load_checkpoint(strict=False)`` does.
@@ -30,7 +33,7 @@ from torch import nn
 LIDAR_PREFIXES: tuple[str, ...] = ("lidar.vfe.", "lidar.encoder.")
 CAMERA_PREFIXES: tuple[str, ...] = ("camera.",)
 MMIM_PREFIXES: tuple[str, ...] = ("mmim.",)
-SOURCES = ("encoders", "stage1")
+SOURCES = ("encoders", "stage1", "swin")
 
 
 class InitError(ValueError):
@@ -159,6 +162,43 @@ def load_stage1(model: nn.Module, path: str | Path) -> InitReport:
                       unused=tuple(sorted(k for k in source if k not in own)), skipped=tuple(skipped), name="stage1")
 
 
+def load_swin(model: nn.Module, path: str | Path) -> InitReport:
+    """An ImageNet / nuImages Swin checkpoint into ``model.camera`` (Microsoft / timm / mmdet layouts)."""
+    from unim2ae.models.camera.weights import load_swin_weights, read_state_dict
+
+    camera = getattr(model, "camera", None)
+    if camera is None:
+        raise InitError("--init swin=…: this model has no camera encoder (--modalities both)")
+    try:
+        raw = read_state_dict(path)
+    except (OSError, ValueError, RuntimeError) as e:
+        raise InitError(f"{path}: not a readable Swin checkpoint ({e})") from e
+    marker = next((k for k in raw if "patch_embed.projection." in k), None)
+    if marker is not None:  # mmdet SwinTransformer names (e.g. a nuImages detector's backbone)
+        from unim2ae.downstream.interop.rules import apply_rules
+        from unim2ae.downstream.interop.tables import mmdet_swin_rules
+
+        prefix = marker[: marker.index("patch_embed.projection.")]
+        mapping = apply_rules({k: v for k, v in raw.items() if k.startswith(prefix)},
+                              mmdet_swin_rules(prefix, "camera.", camera.cfg.num_stages, unfold_order=True))
+        own = model.state_dict()
+        bad = [k for k, v in mapping.tensors.items() if k in own and own[k].shape != v.shape]
+        if bad:
+            raise InitError(f"{path}: Swin tensors of another shape, e.g. {bad[0]}")
+        loaded = {k: v for k, v in mapping.tensors.items() if k in own}
+        model.load_state_dict(loaded, strict=False)
+        wanted = {k for k in own if k.startswith("camera.")}
+        return InitReport(source=str(path), kind="mmdet Swin", loaded=tuple(sorted(loaded)),
+                          missing=tuple(sorted(wanted - set(loaded))),
+                          unused=tuple(sorted(set(raw) - set(mapping.sources.values()))), name="swin")
+    try:
+        r = load_swin_weights(camera, raw)
+    except ValueError as e:
+        raise InitError(f"{path}: {e}") from e
+    return InitReport(source=str(path), kind=f"{r.layout} Swin", loaded=tuple(f"camera.{k}" for k in r.loaded),
+                      missing=tuple(f"camera.{k}" for k in r.missing), unused=r.unexpected + r.ignored, name="swin")
+
+
 def parse_sources(specs) -> dict[str, str]:
     """``["stage1=RUN", "encoders=FILE"]`` (a bare path = ``encoders``) -> ``{name: path}``; each name once."""
     out: dict[str, str] = {}
@@ -195,6 +235,8 @@ def load_sources(model: nn.Module, specs, modalities: str = "lidar", fuser: str 
     if "encoders" in sources:
         prefixes = encoder_prefixes(modalities, fuser, "stage1" in sources)
         reports.append(load_pretrained(model, sources["encoders"], prefixes))
+    if "swin" in sources:
+        reports.append(load_swin(model, sources["swin"]))
     return reports
 
 
