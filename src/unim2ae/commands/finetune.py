@@ -38,7 +38,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--init", action="append", default=None, metavar="[NAME=]PATH|none",
                         help="weight sources (required for a new run; repeatable): encoders=PATH (or a bare PATH) = an "
                         "`unim2ae export` file or a pre-training checkpoint/run directory; stage1=RUN = a LiDAR-only "
-                        "detection run (the fusion recipe's second stage); `none` = from scratch")
+                        "detection run (the fusion recipe's second stage); swin=PATH = an ImageNet / nuImages Swin-T "
+                        "(Microsoft, timm or mmdet layout); `none` = from scratch")
     parser.add_argument("--gt-database", default=None, metavar="DIR",
                         help="GT database from `unim2ae build-gt-database` (the paper preset pastes objects)")
     parser.add_argument("--label-fraction", type=float, default=None, choices=sorted(FRACTION_RESIDUES),
