@@ -92,7 +92,7 @@ class DetectorConfig:
 
     lidar: LidarConfig = field(default_factory=detection_lidar_paper)
     attached_convs: int = 3
-    attached_bn_momentum: float = 0.01
+    attached_bn_momentum: float = 0.01  # the attached convs' and the MMIM deblock_fusion's BatchNorm (official)
     bev: BEVDecoderConfig = field(default_factory=BEVDecoderConfig.paper)
     head: TransFusionHeadConfig = field(default_factory=TransFusionHeadConfig.paper)
     post_center_range: tuple[float, float, float, float, float, float] = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
@@ -219,7 +219,8 @@ class Detector(nn.Module):
                 self.deblock_lidar = VolumeDeblock(cfg.lidar.d_model, f.volume_dim, f.norm_groups)
                 self.deblock_camera = VolumeDeblock(C_cam, f.volume_dim, f.norm_groups)
                 self.mmim = MMIM(f, 2)
-                self.deblock_fusion = DeblockFusion(f.volume_dim, 1, cfg.fused_channels)
+                self.deblock_fusion = DeblockFusion(f.volume_dim, 1, cfg.fused_channels,
+                                                    bn_momentum=cfg.attached_bn_momentum)  # official 0.01
         self.decoder = BEVDecoder(cfg.bev)
         self.head = TransFusionHead(cfg.head, cfg.bev.out_channels_total, self.coder)
         self.loss_weights = dataclasses.asdict(cfg.loss_weights)
