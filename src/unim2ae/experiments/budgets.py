@@ -86,7 +86,7 @@ BUDGETS: dict[str, Budget] = {
     ),
     "cpu": Budget(
         name="cpu", preset="small", base_preset="tiny", pretrain_overrides=SMALL_PRETRAIN_OVERRIDES,
-        finetune_overrides=SMALL_FINETUNE_OVERRIDES, pretrain_steps=100, finetune_epochs=1, batch_size=2, seeds=3,
+        finetune_overrides=SMALL_FINETUNE_OVERRIDES, pretrain_steps=300, finetune_epochs=8, batch_size=2, seeds=3,
         world=CPU_WORLD, default_tables=("detection", "data_efficiency"),
         notes=("the miniature: small models and a small synthetic world; directions, not magnitudes",),
     ),
