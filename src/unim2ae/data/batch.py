@@ -24,8 +24,10 @@ class Sample:
         img_aug: ``(Ncam, 4, 4)`` pixel transform of each camera's resize/crop/flip.
         lidar_aug: ``(4, 4)`` rotation/scale/flip applied to the points and boxes.
         boxes: ``(M, 9)`` fp32 ``(x, y, z, l, w, h, yaw, vx, vy)`` in the augmented LiDAR frame.
-        labels: ``(M,)`` int64 detection class index (see ``unim2ae.data.nuscenes.CLASSES``).
+        labels: ``(M,)`` int64 class index: ``unim2ae.data.nuscenes.CLASSES`` in the pre-training dataset,
+            ``unim2ae.downstream.detection.classes.DETECTION_CLASSES`` in the detection dataset.
         token: the nuScenes sample token.
+        masks: ``(6, X, Y)`` bool BEV map rasters, x-major (segmentation only; ``None`` elsewhere).
     """
 
     points: torch.Tensor
@@ -36,6 +38,7 @@ class Sample:
     boxes: torch.Tensor
     labels: torch.Tensor
     token: str = ""
+    masks: torch.Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -48,6 +51,7 @@ class Batch:
         images: ``(B, Ncam, 3, H, W)``; lidar2img / img_aug: ``(B, Ncam, 4, 4)``; lidar_aug ``(B, 4, 4)``.
         boxes / labels: per-sample lists (ragged).
         tokens: per-sample nuScenes tokens.
+        masks: ``(B, 6, X, Y)`` bool BEV map rasters, x-major (segmentation), else ``None``.
     """
 
     points: torch.Tensor
@@ -59,6 +63,7 @@ class Batch:
     boxes: list[torch.Tensor] = field(default_factory=list)
     labels: list[torch.Tensor] = field(default_factory=list)
     tokens: list[str] = field(default_factory=list)
+    masks: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -107,4 +112,14 @@ def collate(samples: list[Sample]) -> Batch:
         boxes=[s.boxes for s in samples],
         labels=[s.labels for s in samples],
         tokens=[s.token for s in samples],
+        masks=_stack_masks(samples),
     )
+
+
+def _stack_masks(samples: list[Sample]) -> torch.Tensor | None:
+    have = [s.masks is not None for s in samples]
+    if not any(have):
+        return None
+    if not all(have):
+        raise ValueError("collate: some samples have map rasters and some do not")
+    return torch.stack([s.masks for s in samples])
