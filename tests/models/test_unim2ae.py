@@ -134,6 +134,7 @@ def test_paper_preset_builds_with_the_official_parameter_counts():
     assert model.volume_grid.grid_size == (200, 200, 2)
 
 
+@pytest.mark.slow
 def test_short_run_on_the_real_frame_lowers_the_loss(tiny_batch):
     torch.manual_seed(0)
     model = UniM2AE(tiny())

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 import torch
 
 from unim2ae.data.batch import collate
@@ -16,6 +17,7 @@ from unim2ae.models.unim2ae import UniM2AE
 from unim2ae.presets import tiny
 
 
+@pytest.mark.slow
 def test_camera_only_pretraining_halves_its_loss_on_the_real_frame(real_frame, tmp_path):
     torch.manual_seed(0)
     base = tiny()

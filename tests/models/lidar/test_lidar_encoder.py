@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 import torch
 
 from unim2ae.data.batch import Batch
@@ -61,6 +62,7 @@ def test_encoder_unmasked_encodes_every_voxel_masked_only_the_visible(real_frame
     assert missing == []
 
 
+@pytest.mark.slow
 def test_lidar_only_pretraining_halves_its_loss_on_the_real_frame(real_frame, real_expected):
     torch.manual_seed(0)
     pts = _real_points(real_frame, real_expected)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import pytest
 import torch
 
 from unim2ae.models.lidar.config import LidarConfig
@@ -80,6 +81,7 @@ def test_paper_shapes_and_init():
     assert float(w.abs().max()) <= (6 / (128 + 256)) ** 0.5 + 1e-6
 
 
+@pytest.mark.slow
 def test_sst_block_gradcheck_float64():
     c = _coords(n=40, B=1, seed=4)
     cfg = dataclasses.replace(CFG, d_model=8, num_heads=2, ffn_dim=8, vfe_channels=(8, 8))
