@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from unim2ae.commands.pretrain import _is_main, normalize_overrides
 
-HELP = "fine-tune for 3-D detection (TransFusion-L-SST, BEVFusion-SST, UniM2AE w/MMIM) from pre-training or scratch"
+HELP = "fine-tune for 3-D detection or BEV map segmentation, from pre-training or from scratch"
 ACCEPTS_OVERRIDES = True
 
 
@@ -23,9 +23,10 @@ def add_arguments(parser) -> None:
     from unim2ae.config import PRESETS
     from unim2ae.data.detection.fraction import FRACTION_RESIDUES
 
-    parser.add_argument("--task", choices=("detection",), default=None, help="the downstream task")
-    parser.add_argument("--modalities", choices=("lidar", "both"), default=None,
-                        help="input modalities (default lidar: TransFusion-L-SST / UniM2AE-L; both: camera + LiDAR)")
+    parser.add_argument("--task", choices=("detection", "segmentation"), default=None, help="the downstream task")
+    parser.add_argument("--modalities", choices=("lidar", "camera", "both"), default=None,
+                        help="input modalities: detection lidar (default: TransFusion-L-SST / UniM2AE-L) or both; "
+                        "segmentation camera (default: UniM2AE-C) or both")
     parser.add_argument("--fuser", choices=("conv", "mmim"), default=None,
                         help="with --modalities both: conv = BEVFusion-SST / UniM2AE (default), mmim = UniM2AE w/MMIM")
     parser.add_argument("--data", help="nuScenes-format dataroot")
@@ -76,7 +77,7 @@ def prepare(args):
             if getattr(args, name) is not None:
                 flag = "--" + name.replace("_", "-")
                 raise ConfigError(f"{flag} cannot change on --resume (it is in {run_dir}/config.yaml)")
-        cfg = frc.load(run_dir / "config.yaml")
+        cfg = frc.load_any(run_dir / "config.yaml")
         if args.data:
             cfg = dataclasses.replace(cfg, source=dataclasses.replace(cfg.source, root=str(args.data)))
         cfg = dataclasses.replace(cfg, train=with_length(cfg.train, epochs=args.epochs, steps=args.steps))
@@ -93,7 +94,10 @@ def prepare(args):
     run_dir = Path(args.out)
     if latest_checkpoint(run_dir / "checkpoints") is not None:
         raise ConfigError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --out")
-    modalities = args.modalities or "lidar"
+    segmentation = args.task == "segmentation"
+    modalities = args.modalities or ("camera" if segmentation else "lidar")
+    if modalities not in (("camera", "both") if segmentation else ("lidar", "both")):
+        raise ConfigError(f"--modalities {modalities} does not exist for {args.task}")
     if args.fuser is not None and modalities != "both":
         raise ConfigError("--fuser needs --modalities both")
     if [s.lower() for s in args.init] == ["none"]:
@@ -104,6 +108,14 @@ def prepare(args):
         init = tuple(f"{k}={Path(v).resolve()}" for k, v in parse_sources(args.init).items())
     source = rc.DataSource(root=str(args.data), version=args.version or "v1.0-mini", split=args.split or "")
     index = rc.open_index(source)
+    if segmentation:
+        if args.gt_database or args.label_fraction is not None:
+            raise ConfigError("--gt-database and --label-fraction are detection options")
+        cfg = frc.resolve_segmentation(args.preset or "paper", source, modalities=modalities,
+                                       fuser=args.fuser or "conv", init=init, source_width=rc.source_width(index),
+                                       epochs=args.epochs, steps=args.steps, batch_size=args.batch_size,
+                                       overrides=overrides)
+        return cfg, run_dir, False, index
     cfg = frc.resolve(args.preset or "paper", source, modalities=modalities, fuser=args.fuser or "conv",
                       init=init, gt_database=args.gt_database or "",
                       source_width=rc.source_width(index), label_fraction=args.label_fraction, epochs=args.epochs,
@@ -121,8 +133,12 @@ def run(args) -> int:
 
     try:
         cfg, run_dir, resume, index = prepare(args)
-        dataset = frc.build_dataset(cfg, train=True, index=index)
-        model = frc.build_model(cfg)
+        if cfg.task == "segmentation":
+            dataset = frc.build_segmentation_dataset(cfg, train=True, index=index)
+            model = frc.build_segmenter(cfg)
+        else:
+            dataset = frc.build_dataset(cfg, train=True, index=index)
+            model = frc.build_model(cfg)
         m = cfg.model
         reports = load_sources(model, cfg.init, m.modalities, m.fuser) if (cfg.init and not resume) else None
     except (ConfigError, DataError, CheckpointError, InitError, KeyError, ValueError) as e:
@@ -139,7 +155,7 @@ def run(args) -> int:
         elif not resume:
             print("finetune: no --init: every parameter starts from its initialisation (scratch)")
         verb = "resuming" if resume else "starting"
-        kind = "lidar" if cfg.model.modalities == "lidar" else f"camera + lidar, {cfg.model.fuser} fuser"
+        kind = cfg.model.modalities if cfg.model.modalities != "both" else f"camera + lidar, {cfg.model.fuser} fuser"
         print(f"finetune: {verb} {run_dir} (task {cfg.task}, {kind}, preset {cfg.preset}, "
               f"{len(dataset)} samples/epoch, {sum(p.numel() for p in model.parameters()):,} parameters)")
     try:

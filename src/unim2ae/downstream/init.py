@@ -218,6 +218,8 @@ def parse_sources(specs) -> dict[str, str]:
 
 def encoder_prefixes(modalities: str, fuser: str, with_stage1: bool) -> tuple[str, ...]:
     """What ``encoders`` loads into a detector of these modalities (see the module docstring)."""
+    if modalities == "camera":  # the camera-only segmentation model
+        return CAMERA_PREFIXES
     prefixes: tuple[str, ...] = () if with_stage1 else LIDAR_PREFIXES
     if modalities == "both":
         prefixes += CAMERA_PREFIXES + (MMIM_PREFIXES if fuser == "mmim" else ())

@@ -25,6 +25,7 @@ from unim2ae.config import ConfigError, apply_overrides, check_preset, from_dict
 from unim2ae.data.config import REFERENCE_IMAGE_WIDTH
 from unim2ae.data.detection.config import DetectionDataConfig
 from unim2ae.downstream.detection.model import DetectorConfig, with_camera
+from unim2ae.downstream.segmentation.model import SegmentationConfig
 from unim2ae.train.config import TrainConfig, with_length
 from unim2ae.train.run_config import DataSource
 
@@ -200,3 +201,102 @@ def build_dataset(cfg: FinetuneRunConfig, train: bool = True, index=None, split:
     if train and cfg.cbgs:
         dataset = CBGSDataset(dataset, seed=cfg.train.seed)
     return dataset
+
+
+# ---- BEV map segmentation --------------------------------------------------------------------------------------
+def segmentation_train_paper(modalities: str, fuser: str) -> TrainConfig:
+    """§8.1 seg columns: AdamW 1e-4, wd 0.01, cyclic lr and beta1; camera 20 epochs x 8, fusion-SST 20 x 4,
+    MMIM 24 x 4 (per GPU)."""
+    epochs, batch = (20, 8) if modalities == "camera" else ((20, 4) if fuser == "conv" else (24, 4))
+    return dataclasses.replace(finetune_train_paper(), epochs=epochs, batch_size=batch)
+
+
+@dataclass(frozen=True)
+class SegmentationRunConfig:
+    """A BEV map-segmentation fine-tuning run (``RUN_DIR/config.yaml`` with ``task: segmentation``).
+
+    ``init`` sources as :class:`FinetuneRunConfig` (``encoders=`` the pre-training export; ``swin=`` an ImageNet /
+    nuImages Swin). The data pipeline is the detection one with images on and no GT paste; the rasters come from the
+    dataroot's map expansion through ``NuScenesMap`` on ``model.output_grid``."""
+
+    task: Literal["segmentation"] = "segmentation"
+    preset: str = "paper"
+    source: DataSource = field(default_factory=DataSource)
+    model: SegmentationConfig = field(default_factory=SegmentationConfig)
+    data: DetectionDataConfig = field(default_factory=DetectionDataConfig.fusion)
+    train: TrainConfig = field(default_factory=lambda: segmentation_train_paper("camera", "conv"))
+    init: tuple[str, ...] = ()
+    raster_cache: str = ""  # a folder for the per-sample rasters ("" = in memory, per worker)
+
+    def __post_init__(self) -> None:
+        check_preset(self.preset, "fine-tuning")
+
+
+def segmentation_run_preset(name: str, modalities: str = "camera", fuser: str = "conv") -> SegmentationRunConfig:
+    check_preset(name, "fine-tuning")
+    if modalities not in ("camera", "both"):
+        raise ConfigError(f"segmentation modalities are camera or both, got {modalities!r}")
+    if name == "paper":
+        return SegmentationRunConfig(model=SegmentationConfig.paper(modalities, fuser),
+                                     train=segmentation_train_paper(modalities, fuser))
+    data = dataclasses.replace(DetectionDataConfig.tiny(), load_images=True, gt_paste_stop_epoch=-1)
+    return SegmentationRunConfig(preset=name, model=SegmentationConfig.tiny(modalities, fuser), data=data,
+                                 train=finetune_train_tiny())
+
+
+def resolve_segmentation(preset: str, source: DataSource, *, modalities: str = "camera", fuser: str = "conv",
+                         init: tuple[str, ...] = (), source_width: int | None = None, epochs: int | None = None,
+                         steps: int | None = None, batch_size: int | None = None,
+                         overrides: list[str] = ()) -> SegmentationRunConfig:
+    cfg = dataclasses.replace(segmentation_run_preset(preset, modalities, fuser), source=source, init=tuple(init))
+    if source_width is not None and source_width != REFERENCE_IMAGE_WIDTH:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, base=cfg.data.base.for_source_width(
+            source_width)))
+    train = with_length(cfg.train, epochs=epochs, steps=steps)
+    if batch_size is not None:
+        train = dataclasses.replace(train, batch_size=batch_size)
+    return apply_overrides(dataclasses.replace(cfg, train=train), list(overrides))
+
+
+def load_any(path: str | Path):
+    """A fine-tuning config of either task (``task`` decides)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read the run config ({e})") from e
+    return loads_any(text, str(path))
+
+
+def loads_any(text: str, where: str = "config"):
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{where}: {e}") from e
+    if isinstance(data, dict) and data.get("task") == "segmentation":
+        try:
+            return from_dict(SegmentationRunConfig, data)
+        except (ConfigError, TypeError, ValueError) as e:
+            raise ConfigError(f"{where}: {e}") from e
+    return loads(text, where)
+
+
+def build_segmenter(cfg: SegmentationRunConfig):
+    import torch
+
+    from unim2ae.downstream.segmentation.model import Segmenter
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(cfg.train.seed)
+        return Segmenter(cfg.model)
+
+
+def build_segmentation_dataset(cfg: SegmentationRunConfig, train: bool = True, index=None, split: str | None = None):
+    from unim2ae.data.segmentation import MapGroundTruth, MapRasterCache
+    from unim2ae.data.segmentation.dataset import SegmentationDataset
+
+    cache = MapRasterCache(directory=cfg.raster_cache or None)
+    gt = MapGroundTruth(cfg.source.root, cfg.source.version, grid=cfg.model.output_grid, cache=cache)
+    keyframes = keyframes_of(cfg, split, index)
+    grid = cfg.model.lidar.grid
+    return SegmentationDataset(keyframes, cfg.data, grid, gt, train=train, seed=cfg.train.seed)
