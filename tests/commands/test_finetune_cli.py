@@ -139,3 +139,30 @@ def test_two_stage_fusion_recipe_through_the_cli(det_root, encoders, tmp_path, c
     assert main(["finetune", *common, "--fuser", "mmim", "--init", "none", "--out", str(tmp_path / "x")]) == 2
     assert main(["finetune", *common, "--init", f"stage1={stage1}", "--out", str(tmp_path / "y")]) == 2
     assert "second stage" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_segmentation_finetune_and_evaluate(det_root, encoders, tmp_path, capsys):
+    """Camera-only BEV map segmentation from the pre-trained Swin, then mIoU through the map expansion rasters."""
+    run = tmp_path / "seg"
+    assert main(["finetune", "--task", "segmentation", "--data", str(det_root), "--preset", "tiny", "--init",
+                 str(encoders), "--out", str(run), "--steps", "2", "--batch-size", "1",
+                 "--train.progress", "false"]) == 0
+    printed = capsys.readouterr().out
+    assert "init encoders from export" in printed and "(task segmentation, camera" in printed
+    init = json.loads((run / "init.json").read_text())["encoders"]
+    assert init["loaded"] and all(k.startswith("camera.") for k in init["loaded"])
+    cfg = frc.load_any(run / "config.yaml")
+    assert cfg.task == "segmentation" and cfg.model.modalities == "camera"
+    recs = [r for r in read_metrics(run) if "loss" in r]
+    assert len(recs) == 2 and {f"terms/seg_{c}" for c in cfg.model.classes} <= set(recs[0])
+    scene = json.loads((det_root / "v1.0-mini" / "scene.json").read_text())[0]["name"]
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--checkpoint", str(run), "--data", str(det_root), "--version", "v1.0-mini",
+                 "--scenes", scene, "--out", str(out)]) == 0
+    summary = json.loads((out / "metrics_summary.json").read_text())
+    assert summary["task"] == "segmentation" and 0.0 <= summary["mIoU"] <= 1.0
+    assert "drivable_area/iou@max" in summary and summary["samples"] == 2
+    assert "mIoU:" in capsys.readouterr().out
+    assert main(["finetune", "--task", "segmentation", "--modalities", "lidar", "--data", str(det_root),
+                 "--init", "none", "--out", str(tmp_path / "x")]) == 2
