@@ -1,4 +1,5 @@
-"""One TransFusion-L-SST training step on the real nuScenes keyframe: seconds per stage, resident-memory growth
+"""One detector training step (TransFusion-L-SST, or ``--modalities both --fuser conv|mmim`` BEVFusion-SST / UniM²AE
+w/MMIM) on the real nuScenes keyframe: seconds per stage, resident-memory growth
 and the step's peak memory (batch 1); then the target ops (batched rotated IoU3D vs a shapely loop, Hungarian
 assignment per sample) from ``detection_ops.py``.
 
@@ -7,6 +8,7 @@ The real frame has no sweeps in the fixture, so the paper pipeline pads the 9 sw
 
     python benchmarks/detection.py                  # paper preset (must fit this 24 GB machine at batch 1)
     python benchmarks/detection.py --preset tiny
+    python benchmarks/detection.py --modalities both --fuser mmim [--preset tiny]
 """
 
 from __future__ import annotations
@@ -28,20 +30,22 @@ from timing import best_time
 from unim2ae.data.batch import collate
 from unim2ae.data.detection.dataset import DetectionDataset
 from unim2ae.data.nuscenes import NuScenesIndex
-from unim2ae.downstream.bev import tokens_to_bev
 from unim2ae.downstream.detection.assigner import hungarian_assign
-from unim2ae.downstream.detection.model import DetectorConfig, Detector
+from unim2ae.downstream.detection.model import Detector, DetectorConfig
 from unim2ae.downstream.run_config import run_preset
 
 
 def step(model: Detector, opt, batch, measure) -> None:
     opt.zero_grad(set_to_none=True)
-    with measure("voxelize_vfe_sst"):
-        tokens = model.lidar.encode(batch.points, batch.batch_idx, batch.batch_size)
-    with measure("bev_attached_convs"):
-        bev = model.attached(tokens_to_bev(tokens.feats, tokens.coords_bzyx, model.grid.grid_size, batch.batch_size))
+    with measure("lidar_voxelize_vfe_sst_attached"):
+        x = model.attached(model.lidar_map(batch))
+    if model.cfg.modalities == "both":
+        with measure("camera_swin_fpn_lss"):
+            camera = model.camera_map(batch)
+        with measure("fuse"):
+            x = model.fuse(x, camera)
     with measure("second_fpn"):
-        feats = model.decoder(bev)
+        feats = model.decoder(x)
     with measure("head"):
         out = model.head(feats)
     with measure("targets_losses"):
@@ -55,13 +59,15 @@ def step(model: Detector, opt, batch, measure) -> None:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="paper", choices=["paper", "tiny"])
+    p.add_argument("--modalities", default="lidar", choices=["lidar", "both"])
+    p.add_argument("--fuser", default="conv", choices=["conv", "mmim"])
     p.add_argument("--dataroot", type=Path, default=Path(os.environ.get("UNIM2AE_REAL_FRAME", DEFAULT_ROOT)))
     p.add_argument("--threads", type=int, default=torch.get_num_threads())
     p.add_argument("--repeats", type=int, default=5, help="repeats of the target-op timings")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    run = run_preset(args.preset)
+    run = run_preset(args.preset, args.modalities, args.fuser)
     cfg: DetectorConfig = run.model
     data = dataclasses.replace(run.data, gt_paste_stop_epoch=-1)
     index = NuScenesIndex.build(args.dataroot, "v1.0-mini", cache_dir=Path("/tmp") / f"unim2ae_bench_{os.getuid()}")
@@ -95,7 +101,9 @@ def main() -> int:
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     if rss is not None:
         rss.close()
-    print(f"preset: {args.preset}, batch 1, {batch.points.shape[0]} points, grid {cfg.lidar.grid.grid_size}, "
+    kind = args.modalities if args.modalities == "lidar" else f"camera + lidar ({args.fuser})"
+    print(f"preset: {args.preset}, {kind}, batch 1, {batch.points.shape[0]} points, images "
+          f"{tuple(batch.images.shape[1:])}, grid {cfg.lidar.grid.grid_size}, "
           f"{len(batch.boxes[0])} GT boxes, threads {args.threads}, "
           f"params {sum(p_.numel() for p_ in model.parameters()) / 1e6:.2f}M")
     for name, s in seconds.items():

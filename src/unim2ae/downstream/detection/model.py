@@ -241,7 +241,10 @@ class Detector(nn.Module):
         lidar = self.attached(self.lidar_map(batch))
         if self.cfg.modalities == "lidar":
             return lidar
-        camera = self.camera_map(batch)
+        return self.fuse(lidar, self.camera_map(batch))
+
+    def fuse(self, lidar: torch.Tensor, camera: torch.Tensor) -> torch.Tensor:
+        """The two modality maps (volumes for MMIM) -> the fused ``[B, fused_channels, X, Y]``."""
         if self.cfg.fuser == "conv":
             return self.fuser(camera, lidar)
         fused_lidar, fused_camera = self.mmim([self.deblock_lidar(lidar), self.deblock_camera(camera)])
