@@ -18,6 +18,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from unim2ae.data.batch import POINT_FEATURES
 from unim2ae.geometry.precision import full_precision
 from unim2ae.geometry.voxel_grid import VoxelGrid
 from unim2ae.ops.scatter import scatter_max, scatter_mean
@@ -34,12 +35,12 @@ def point_decorations(points: torch.Tensor, vox: Voxelization, grid: VoxelGrid) 
 
 
 class DynamicVFE(nn.Module):
-    """Args: grid; in_channels: raw point features (5); channels: output width per layer ((64, 128))."""
+    """Args: grid; in_channels: raw point features (``len(POINT_FEATURES)``); channels: output width per layer."""
 
     def __init__(
         self,
         grid: VoxelGrid,
-        in_channels: int = 5,
+        in_channels: int = len(POINT_FEATURES),
         channels: tuple[int, ...] = (64, 128),
         bn_eps: float = 1e-3,
         bn_momentum: float = 0.01,
