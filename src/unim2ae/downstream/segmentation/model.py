@@ -207,7 +207,7 @@ class SegmentationOutput:
 
 def batch_masks(batch: Batch) -> torch.Tensor:
     """The ground-truth rasters of a batch, ``[B, K, X', Y']`` bool (``batch.masks``)."""
-    masks = getattr(batch, "masks", None)
+    masks = batch.masks
     if masks is None:
         raise ValueError("Segmenter: training needs the ground-truth map rasters (batch.masks [B, 6, X, Y] bool, "
                          "from unim2ae.data.segmentation.MapGroundTruth); pass masks= or use a segmentation dataset")
