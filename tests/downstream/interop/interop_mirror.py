@@ -84,13 +84,15 @@ class ShiftBlock(nn.Module):
 
 
 class SSTv2(nn.Module):
-    def __init__(self, d: int, heads: int, ffn: int, blocks: int, attached: int):
+    """``conv3d``: the MMIM detector's attached convs (``Conv3d`` + ``naiveSyncBN3d``, dilation on all axes)."""
+
+    def __init__(self, d: int, heads: int, ffn: int, blocks: int, attached: int, conv3d: bool = False):
         super().__init__()
         self.block_list = nn.ModuleList(ShiftBlock(d, heads, ffn) for _ in range(blocks))
         dil = (1, 1, 2)
+        conv, bn = (nn.Conv3d, nn.BatchNorm3d) if conv3d else (nn.Conv2d, nn.BatchNorm2d)
         self.conv_layer = nn.ModuleList(
-            nn.Sequential(nn.Conv2d(d, d, 3, padding=dil[k], dilation=dil[k], bias=False),
-                          nn.BatchNorm2d(d, eps=1e-3), nn.ReLU())
+            nn.Sequential(conv(d, d, 3, padding=dil[k], dilation=dil[k], bias=False), bn(d, eps=1e-3), nn.ReLU())
             for k in range(attached)
         )
 
@@ -212,6 +214,136 @@ class OfficialTransFusionLSST(nn.Module):
             b.out_channels_total, h.hidden_channel, h.num_heads, h.ffn_channel, h.head_conv)})
 
 
+class MmdetSwin(nn.Module):
+    """mmdet 2.x ``SwinTransformer`` names (the fine-tuned camera backbone): ``patch_embed.{projection, norm}``,
+    ``stages.{i}.blocks.{j}.{norm1, attn.w_msa.{qkv, proj, relative_position_bias_table,
+    relative_position_index}, norm2, ffn.layers.{0.0, 1}}``, ``stages.{i}.downsample.{norm LN(4C), reduction
+    Linear(4C, 2C, no bias)}``, one ``norm{s}`` per out index, no final norm."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        w, C = cfg.window_size, cfg.embed_dim
+        self.patch_embed = nn.Module()
+        self.patch_embed.projection = nn.Conv2d(cfg.in_chans, C, cfg.patch_size, cfg.patch_size)
+        self.patch_embed.norm = nn.LayerNorm(C)
+        self.stages = nn.ModuleList()
+        for i, (depth, heads) in enumerate(zip(cfg.depths, cfg.num_heads)):
+            d, hidden = C * 2**i, int(C * 2**i * cfg.mlp_ratio)
+            stage = nn.Module()
+            stage.blocks = nn.ModuleList()
+            for _ in range(depth):
+                b = nn.Module()
+                b.norm1, b.norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
+                b.attn = nn.Module()
+                b.attn.w_msa = nn.Module()
+                b.attn.w_msa.relative_position_bias_table = nn.Parameter(torch.zeros((2 * w - 1) ** 2, heads))
+                b.attn.w_msa.register_buffer("relative_position_index", torch.zeros(w * w, w * w, dtype=torch.long))
+                b.attn.w_msa.qkv, b.attn.w_msa.proj = nn.Linear(d, 3 * d), nn.Linear(d, d)
+                b.ffn = nn.Module()
+                b.ffn.layers = nn.Sequential(nn.Sequential(nn.Linear(d, hidden), nn.GELU()), nn.Linear(hidden, d))
+                stage.blocks.append(b)
+            if i < len(cfg.depths) - 1:
+                stage.downsample = nn.Module()
+                stage.downsample.norm = nn.LayerNorm(4 * d)
+                stage.downsample.reduction = nn.Linear(4 * d, 2 * d, bias=False)
+            self.stages.append(stage)
+        for s in cfg.out_stages:
+            self.add_module(f"norm{s}", nn.LayerNorm(C * 2**s))
+
+
+class GeneralizedLSSFPN(nn.Module):
+    """``lateral_convs.{i}`` (1x1, in = level i + the level above) and ``fpn_convs.{i}`` (3x3), mmcv ConvModules
+    (conv without bias, BN2d, ReLU), ``i`` over all levels but the last; top-down, bilinear ``align_corners=False``
+    (``camera+lidar/default.yaml``)."""
+
+    def __init__(self, ins: tuple[int, ...], out: int):
+        super().__init__()
+        n = len(ins) - 1
+        self.lateral_convs = nn.ModuleList(
+            ConvModuleMirror(nn.Conv2d(ins[i] + (ins[i + 1] if i == n - 1 else out), out, 1, bias=False),
+                             nn.BatchNorm2d(out)) for i in range(n))
+        self.fpn_convs = nn.ModuleList(
+            ConvModuleMirror(nn.Conv2d(out, out, 3, padding=1, bias=False), nn.BatchNorm2d(out)) for _ in range(n))
+
+    def forward(self, feats):
+        x = feats[-1]
+        for i in range(len(feats) - 2, -1, -1):
+            up = F.interpolate(x, size=feats[i].shape[-2:], mode="bilinear", align_corners=False)
+            x = self.fpn_convs[i](self.lateral_convs[i](torch.cat([feats[i], up], 1)))
+        return x
+
+
+class DepthLSSTransform(nn.Module):
+    """``dtransform`` / ``depthnet`` Sequentials and the ``frustum`` Parameter ``[D, fH, fW, 3]``
+    (``vtransforms/{base, depth_lss}.py``; the official ``dtransform`` widths are 8, 32, 64, here the config's)."""
+
+    def __init__(self, vt):
+        super().__init__()
+        c1, c2, c3 = vt.dtransform_channels
+        cin = vt.in_channels
+        self.frustum = nn.Parameter(torch.zeros(vt.num_depth_bins, *vt.feature_size, 3), requires_grad=False)
+        self.dtransform = nn.Sequential(
+            nn.Conv2d(1, c1, 1), nn.BatchNorm2d(c1), nn.ReLU(True),
+            nn.Conv2d(c1, c2, 5, stride=4, padding=2), nn.BatchNorm2d(c2), nn.ReLU(True),
+            nn.Conv2d(c2, c3, 5, stride=2, padding=2), nn.BatchNorm2d(c3), nn.ReLU(True),
+        )
+        self.depthnet = nn.Sequential(
+            nn.Conv2d(cin + c3, cin, 3, padding=1), nn.BatchNorm2d(cin), nn.ReLU(True),
+            nn.Conv2d(cin, cin, 3, padding=1), nn.BatchNorm2d(cin), nn.ReLU(True),
+            nn.Conv2d(cin, vt.num_depth_bins + vt.out_channels, 1),
+        )
+
+
+def _camera_encoder(cfg: DetectorConfig) -> nn.ModuleDict:
+    cam = cfg.camera
+    return nn.ModuleDict({
+        "backbone": MmdetSwin(cam),
+        "neck": GeneralizedLSSFPN(tuple(cam.stage_dim(s) for s in cam.out_stages), cfg.camera_neck),
+        "vtransform": DepthLSSTransform(cfg.vtransform),
+    })
+
+
+class OfficialBEVFusionSST(OfficialTransFusionLSST):
+    """``bevfusion_sst.yaml``: + ``encoders.camera.{backbone, neck, vtransform}`` and the ConvFuser ``fuser`` (an
+    ``nn.Sequential`` Conv2d(camera + LiDAR, out, 3, p1, no bias), BN2d, ReLU)."""
+
+    def __init__(self, cfg: DetectorConfig):
+        super().__init__(cfg)
+        self.encoders["camera"] = _camera_encoder(cfg)
+        cin = cfg.vtransform.out_channels + cfg.lidar.d_model
+        self.fuser = nn.Sequential(nn.Conv2d(cin, cfg.fused_channels, 3, padding=1, bias=False),
+                                   nn.BatchNorm2d(cfg.fused_channels), nn.ReLU(True))
+
+
+class OfficialUniM2AEMMIM(OfficialTransFusionLSST):
+    """``unim2ae_MMIM.yaml`` (``fusion_models/unim2ae_mmim.py``): Conv3d attached convs; ``deblock_camera`` /
+    ``deblock_lidar`` (Conv3d k3 s2 p1 no bias, GroupNorm, ReLU), ``deblock_fusion`` (Conv2d 1x1, BN, ReLU,
+    ConvTranspose2d k2 s2, BN, ReLU, Conv2d 1x1, BN, ReLU; no conv bias), ``level_encoding`` ``nn.Embedding(2,
+    C)``, ``fuser`` the MMIM encoder (2 levels); the positional encoding and point generator hold no tensors."""
+
+    def __init__(self, cfg: DetectorConfig):
+        super().__init__(cfg)
+        lc, f = cfg.lidar, cfg.fusion
+        self.encoders["lidar"]["backbone"] = SSTv2(lc.d_model, lc.num_heads, lc.ffn_dim, lc.encoder_blocks,
+                                                    cfg.attached_convs, conv3d=True)
+        self.encoders["camera"] = _camera_encoder(cfg)
+        C, G = f.volume_dim, f.norm_groups
+        z = (lc.grid.grid_size[2] + 1) // 2  # after the stride-2 deblocks
+        self.deblock_camera = nn.Sequential(nn.Conv3d(cfg.vtransform.out_channels, C, 3, 2, 1, bias=False),
+                                            nn.GroupNorm(G, C), nn.ReLU(True))
+        self.deblock_lidar = nn.Sequential(nn.Conv3d(lc.d_model, C, 3, 2, 1, bias=False), nn.GroupNorm(G, C),
+                                           nn.ReLU(True))
+        self.deblock_fusion = nn.Sequential(
+            nn.Conv2d(2 * C * z, C, 1, bias=False), nn.BatchNorm2d(C, eps=1e-3, momentum=0.01), nn.ReLU(True),
+            nn.ConvTranspose2d(C, C, 2, stride=2, bias=False), nn.BatchNorm2d(C, eps=1e-3, momentum=0.01),
+            nn.ReLU(True),
+            nn.Conv2d(C, cfg.fused_channels, 1, bias=False), nn.BatchNorm2d(cfg.fused_channels, eps=1e-3,
+                                                                            momentum=0.01), nn.ReLU(True),
+        )
+        self.level_encoding = nn.Embedding(2, C)
+        self.fuser = MMIMEncoder(f, 2)
+
+
 def randomized(sd: dict[str, torch.Tensor], seed: int = 0) -> dict[str, torch.Tensor]:
     """Distinct random values for every tensor: N(0, 1) floats, positive running variances, random counters."""
     g = torch.Generator().manual_seed(seed)
@@ -301,16 +433,33 @@ def official_convert(pre: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return out
 
 
-def paper_manifest() -> dict[str, list[int]]:
-    """Official names -> shapes of TransFusion-L-SST at the paper size (``lidar/sstv2.yaml``)."""
+def paper_manifest(official: type[nn.Module] = OfficialTransFusionLSST,
+                   cfg: DetectorConfig | None = None) -> dict[str, list[int]]:
+    """Official names -> shapes at the paper size (default TransFusion-L-SST, ``lidar/sstv2.yaml``)."""
     with torch.device("meta"):
-        return {k: list(v.shape) for k, v in OfficialTransFusionLSST(DetectorConfig.paper()).state_dict().items()}
+        return {k: list(v.shape) for k, v in official(cfg or DetectorConfig.paper()).state_dict().items()}
 
 
-if __name__ == "__main__":  # regenerate the committed manifest
+# committed manifests: file name -> (official model, our fuser or None for LiDAR-only)
+MANIFESTS = {
+    "official_transfusion_l_sst_paper.json": (OfficialTransFusionLSST, None),
+    "official_bevfusion_sst_paper.json": (OfficialBEVFusionSST, "conv"),
+    "official_unim2ae_mmim_paper.json": (OfficialUniM2AEMMIM, "mmim"),
+}
+
+
+def manifest_config(fuser: str | None) -> DetectorConfig:
+    from unim2ae.downstream.detection.model import with_camera
+
+    cfg = DetectorConfig.paper()
+    return cfg if fuser is None else with_camera(cfg, fuser)
+
+
+if __name__ == "__main__":  # regenerate the committed manifests
     import json
     from pathlib import Path
 
-    path = Path(__file__).with_name("official_transfusion_l_sst_paper.json")
-    path.write_text(json.dumps(paper_manifest(), indent=0) + "\n")
-    print(f"wrote {path}")
+    for name, (official, fuser) in MANIFESTS.items():
+        path = Path(__file__).with_name(name)
+        path.write_text(json.dumps(paper_manifest(official, manifest_config(fuser)), indent=0) + "\n")
+        print(f"wrote {path}")

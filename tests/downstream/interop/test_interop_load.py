@@ -8,7 +8,7 @@ import fractions
 import pytest
 import torch
 import torch.nn.functional as F
-from interop_mirror import MicrosoftSwin, OfficialTransFusionLSST, official_convert, randomized
+from interop_mirror import OfficialBEVFusionSST, OfficialTransFusionLSST, randomized
 
 from unim2ae.downstream.detection.model import Detector, DetectorConfig, with_camera
 from unim2ae.downstream.interop import (
@@ -68,29 +68,13 @@ def fusion_cfg() -> DetectorConfig:
     return with_camera(DetectorConfig.tiny(), "conv")
 
 
-def bevfusion_sst_state_dict(cfg: DetectorConfig) -> dict[str, torch.Tensor]:
-    """LiDAR + decoder + head from the mirror, the camera as mmdet Swin names (out-index norms norm1-3)."""
-    sd = OfficialTransFusionLSST(cfg).state_dict()
-    swin = {"camera_encoder.backbone.encoder." + k: v for k, v in MicrosoftSwin(cfg.camera).state_dict().items()}
-    for k, v in official_convert(swin).items():
-        last = cfg.camera.num_stages - 1
-        sd[k.replace("backbone.norm.", f"backbone.norm{last}.")] = v
-    for s in cfg.camera.out_stages[:-1]:
-        dim = cfg.camera.stage_dim(s)
-        sd[f"encoders.camera.backbone.norm{s}.weight"], sd[f"encoders.camera.backbone.norm{s}.bias"] = (
-            torch.zeros(dim), torch.zeros(dim))
-    sd["fuser.0.weight"] = torch.zeros(1)  # ConvFuser: not mapped yet
-    return randomized(sd)
-
-
 def test_a_fine_tuned_swin_maps_into_the_fusion_detector_with_the_merge_reordered():
     cfg = fusion_cfg()
     model = Detector(cfg)
-    sd = bevfusion_sst_state_dict(cfg)
+    sd = randomized(OfficialBEVFusionSST(cfg).state_dict())
     mapped, report = official_detector_state_dict_to_ours(sd, model)
     assert {k for k in model.state_dict() if k.startswith("camera.")} <= set(mapped)
-    assert report.unmapped == ("fuser.0.weight",)
-    assert {k.split(".")[0] for k in report.missing} == {"camera_neck", "vtransform", "fuser"}
+    assert report.unmapped == () and report.missing == ()
     merges = sorted(k for k, _ in report.transformed if ".downsample." in k)
     assert len(merges) == 3 * (cfg.camera.num_stages - 1)
     pairs = {ours: off for off, ours in report.mapped}
@@ -98,6 +82,10 @@ def test_a_fine_tuned_swin_maps_into_the_fusion_detector_with_the_merge_reordere
     torch.testing.assert_close(mapped[k], unfold_merge_to_ours("weight", sd[pairs[k]]), rtol=0, atol=0)
     assert pairs["camera.norm.weight"] == "encoders.camera.backbone.norm3.weight"
     assert pairs["camera.norm1.bias"] == "encoders.camera.backbone.norm1.bias"
+    # the same checkpoint into the LiDAR-only detector: its camera path and fuser are reported unmapped
+    _, report = official_detector_state_dict_to_ours(sd, Detector(DetectorConfig.tiny()))
+    assert report.missing == () and {k.split(".")[0] for k in report.unmapped} == {"encoders", "fuser"}
+    assert all(k.startswith(("encoders.camera.", "fuser.")) for k in report.unmapped)
 
 
 # ---- files ---------------------------------------------------------------------------------------------------

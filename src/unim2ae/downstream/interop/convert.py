@@ -3,9 +3,10 @@
 - :func:`official_detector_state_dict_to_ours`: a TransFusion-L-SST / BEVFusion-SST checkpoint (mmdet3d 0.x names,
   ``encoders.lidar.*``, ``decoder.*``, ``heads.object.*``) into a
   :class:`~unim2ae.downstream.detection.model.Detector`, the box code converted to ours. Into a fusion detector the
-  fine-tuned Swin maps too (PatchMerging reordered from mmdet's Unfold order); its camera neck, view transform and
-  fuser are not mapped yet (reported unmapped / missing). Into the LiDAR-only detector a BEVFusion-SST
-  checkpoint's camera and fuser are reported unmapped.
+  fine-tuned Swin maps too (PatchMerging reordered from mmdet's Unfold order), with the GeneralizedLSSFPN neck, the
+  DepthLSS view transform and the fuser (BEVFusion-SST's ConvFuser, or UniM²AE w/MMIM's volume deblocks, MMIM
+  layers, level encoding and ``deblock_fusion``; its Conv3d attached convs map by the same rules as the 2-D ones).
+  Into the LiDAR-only detector a fusion checkpoint's camera and fuser are reported unmapped.
 - :func:`official_pretrain_export_to_ours`: the official ``convert.py`` output (``encoders.lidar.{voxel_encoder,
   backbone}``, ``encoders.camera.backbone`` in mmdet Swin names, ``fuser``) into the names of
   :class:`~unim2ae.models.unim2ae.UniM2AE` and of our export (``lidar.vfe``, ``lidar.encoder``, ``camera``,
@@ -29,8 +30,12 @@ from unim2ae.downstream.interop.tables import (
     OFFICIAL_OBJECT_CLASSES,
     attached_conv_rules,
     bev_decoder_rules,
+    camera_neck_rules,
+    conv_fuser_rules,
+    depth_lss_rules,
     lidar_encoder_rules,
     mmdet_swin_rules,
+    mmim_detector_rules,
     mmim_rules,
     transfusion_head_rules,
 )
@@ -43,13 +48,18 @@ PRETRAIN_PREFIXES: tuple[str, ...] = ("lidar.vfe.", "lidar.encoder.", "camera.",
 PRETRAIN_NEVER_EXPORTED: tuple[str, ...] = ("mmim.level_encoding.weight",)
 
 
-def detector_rules(swin_stages: int | None = None) -> tuple[KeyRule, ...]:
+def detector_rules(swin_stages: int | None = None, fuser: str = "conv") -> tuple[KeyRule, ...]:
     """TransFusion-L-SST: VFE + SST blocks, attached convs, SECOND + SECONDFPN, TransFusion head; with
-    ``swin_stages`` also the fine-tuned mmdet Swin of a fusion detector (its PatchMerging tensors were trained in
-    mmdet's Unfold order and are reordered to ours)."""
+    ``swin_stages`` also the camera path of a fusion detector: the fine-tuned mmdet Swin (its PatchMerging tensors
+    were trained in mmdet's Unfold order and are reordered to ours), the camera neck, the DepthLSS transform and
+    the ``fuser`` (``"conv"``: BEVFusion-SST's ConvFuser; ``"mmim"``: UniM²AE w/MMIM's deblocks + MMIM)."""
     rules = lidar_encoder_rules() + attached_conv_rules() + bev_decoder_rules() + transfusion_head_rules()
     if swin_stages is not None:
+        if fuser not in ("conv", "mmim"):
+            raise ValueError(f"detector_rules: unknown fuser {fuser!r}; known: conv, mmim")
         rules += mmdet_swin_rules("encoders.camera.backbone.", "camera.", swin_stages, unfold_order=True)
+        rules += camera_neck_rules() + depth_lss_rules()
+        rules += conv_fuser_rules() if fuser == "conv" else mmim_detector_rules()
     return rules
 
 
@@ -81,7 +91,8 @@ def official_detector_state_dict_to_ours(
     """
     _check_class_order()
     camera = getattr(model, "camera", None)
-    rules = detector_rules(camera.cfg.num_stages if camera is not None else None)
+    rules = detector_rules(camera.cfg.num_stages if camera is not None else None,
+                           getattr(getattr(model, "cfg", None), "fuser", "conv"))
     return report_against(apply_rules(sd, rules), model.state_dict(), source, DETECTOR_LAYOUT)
 
 

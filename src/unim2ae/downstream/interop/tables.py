@@ -171,3 +171,57 @@ def mmim_rules(official: str = "fuser.", ours: str = "mmim.") -> tuple[KeyRule, 
         KeyRule(f"{lay}.norms.0", f"{ol}.norm1", NORM),
         KeyRule(f"{lay}.norms.1", f"{ol}.norm2", NORM),
     )
+
+
+# ---- the camera path and the fusers of the fusion detectors ------------------------------------------------
+def _conv_bn_sequence(official: str, ours: str, convs: tuple[int, ...], bns: tuple[int, ...],
+                      conv_tensors: tuple[str, ...]) -> list[KeyRule]:
+    """A flat ``nn.Sequential`` of (conv, BN, ReLU) slots with the same indices on both sides."""
+    return ([KeyRule(f"{official}.{n}", f"{ours}.{n}", conv_tensors) for n in convs]
+            + [KeyRule(f"{official}.{n}", f"{ours}.{n}", BATCHNORM) for n in bns])
+
+
+def camera_neck_rules(official: str = "encoders.camera.neck.", ours: str = "camera_neck.") -> tuple[KeyRule, ...]:
+    """GeneralizedLSSFPN (mit-han-lab BEVFusion ``necks/generalized_lss.py``): ``lateral_convs.{i}`` and
+    ``fpn_convs.{i}``, mmcv ConvModules (``conv`` without bias, ``bn``), level ``i`` = the same index as ours
+    (:class:`~unim2ae.downstream.camera.fpn.GeneralizedLSSFPN` ``lateral.{i}`` / ``fpn.{i}`` = (conv, BN, ReLU))."""
+    rules = []
+    for off, our in (("lateral_convs", "lateral"), ("fpn_convs", "fpn")):
+        rules += [KeyRule(f"{official}{off}.{{i}}.conv", f"{ours}{our}.{{i}}.0", WEIGHT_ONLY),
+                  KeyRule(f"{official}{off}.{{i}}.bn", f"{ours}{our}.{{i}}.1", BATCHNORM)]
+    return tuple(rules)
+
+
+def depth_lss_rules(official: str = "encoders.camera.vtransform.", ours: str = "vtransform.") -> tuple[KeyRule, ...]:
+    """DepthLSSTransform (``vtransforms/depth_lss.py``): ``dtransform`` (conv 0, 3, 6 with bias; BN 1, 4, 7) and
+    ``depthnet`` (conv 0, 3, 6 with bias; BN 1, 4), the same Sequential indices as ours. The ``frustum``
+    Parameter (``requires_grad=False``, ``[D, fH, fW, 3]``) is geometry derived from the config: ours builds it
+    from ``image_size``, ``feature_size`` and ``dbound`` and is not a tensor of the model."""
+    return tuple(
+        _conv_bn_sequence(f"{official}dtransform", f"{ours}dtransform", (0, 3, 6), (1, 4, 7), LINEAR)
+        + _conv_bn_sequence(f"{official}depthnet", f"{ours}depthnet", (0, 3, 6), (1, 4), LINEAR)
+        + [KeyRule(official.rstrip("."), None, ("frustum",),
+                   note="derived geometry (the image-plane frustum of the config's image / feature size and depth "
+                        "bins); ours computes it and keeps no tensor")]
+    )
+
+
+def conv_fuser_rules(official: str = "fuser.", ours: str = "fuser.") -> tuple[KeyRule, ...]:
+    """ConvFuser (``fusers/conv.py``, an ``nn.Sequential`` conv (no bias), BN, ReLU) ->
+    :class:`~unim2ae.downstream.fuser.ConvFuser` ``fuse.{0, 1}``; input channels ``cat([camera, lidar])`` in
+    both."""
+    return (KeyRule(f"{official}0", f"{ours}fuse.0", WEIGHT_ONLY),
+            KeyRule(f"{official}1", f"{ours}fuse.1", BATCHNORM))
+
+
+def mmim_detector_rules() -> tuple[KeyRule, ...]:
+    """UniM²AE w/MMIM (``fusion_models/unim2ae_mmim.py``): ``deblock_lidar`` / ``deblock_camera`` (Conv3d no
+    bias, GroupNorm, ReLU), ``fuser`` (the MMIM layers, same names as the pre-training export), its
+    ``level_encoding`` (fine-tuned here, unlike the export), ``deblock_fusion`` (conv 0, 3, 6 no bias; BN 1, 4, 7).
+    Volumes are ``[B, C, X, Y, Z]`` in both, so the Conv3d kernels need no permutation."""
+    rules = []
+    for part in ("deblock_lidar", "deblock_camera"):
+        rules += [KeyRule(f"{part}.0", f"{part}.0", WEIGHT_ONLY), KeyRule(f"{part}.1", f"{part}.1", NORM)]
+    rules += _conv_bn_sequence("deblock_fusion", "deblock_fusion.layers", (0, 3, 6), (1, 4, 7), WEIGHT_ONLY)
+    rules.append(KeyRule("level_encoding", "mmim.level_encoding", WEIGHT_ONLY))
+    return tuple(rules) + mmim_rules("fuser.", "mmim.")
