@@ -75,8 +75,8 @@ def detection_lidar_tiny() -> LidarConfig:
 
 
 def detection_camera_paper() -> CameraConfig:
-    """Swin-T, dense, with the stage 2-4 outputs (/8, /16, /32 at 192/384/768) for the FPN (§5.2)."""
-    return dataclasses.replace(CameraConfig.paper(), out_stages=(1, 2, 3))
+    """Swin-T, dense, with the stage 2-4 outputs (/8, /16, /32 at 192/384/768) for the FPN, drop-path 0.2 (§5.2)."""
+    return dataclasses.replace(CameraConfig.paper(), out_stages=(1, 2, 3), drop_path=0.2)
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ class CameraConfig:
     """Hyper-parameters of the camera branch (defaults = the official Swin-T pre-training setup).
 
     Encoder (official ``MAESwinEncoder``): patch 4, dim 96, depths [2,2,6,2], heads [3,6,12,24],
-    window 7, MLP ratio 4, qkv bias, LayerNorm eps 1e-6, no absolute position embedding.
+    window 7, MLP ratio 4, qkv bias, LayerNorm eps 1e-6, no absolute position embedding, no drop-path.
     Masking: 75 % of the final-stride grid cells removed (``shared_mask`` = the official one mask
     for all cameras and samples; default is one mask per image).
     Decoder (official ``MAESwinDecoder``): 512-d, 1 block, 16 heads, MLP ratio 4, fixed 2-D sin-cos
@@ -37,6 +37,9 @@ class CameraConfig:
     # stages whose (pre-downsample) maps are also returned as dense features, for an FPN (official
     # downstream: (1, 2, 3) = /8, /16, /32 at 192/384/768 for Swin-T); () = final tokens only
     out_stages: tuple[int, ...] = ()
+    # stochastic depth: the rate of the last block, linearly spaced from 0 at the first block (mmdet's rule); training
+    # only, one draw per image and residual branch. Official pre-training 0; fine-tuning 0.2 (det) / 0.3 (seg)
+    drop_path: float = 0.0
 
     mask_ratio: float = 0.75
     shared_mask: bool = False
@@ -76,6 +79,8 @@ class CameraConfig:
             raise ValueError(f"CameraConfig: decoder_dim {self.decoder_dim} must be divisible by 4 (2-D sin-cos)")
         if not 0.0 <= self.mask_ratio < 1.0:
             raise ValueError(f"CameraConfig: mask_ratio must be in [0, 1), got {self.mask_ratio}")
+        if not 0.0 <= self.drop_path < 1.0:
+            raise ValueError(f"CameraConfig: drop_path must be in [0, 1), got {self.drop_path}")
         if self.window_size < 1 or self.patch_size < 1:
             raise ValueError("CameraConfig: window_size and patch_size must be >= 1")
 

@@ -7,7 +7,8 @@ the shared ragged op (``unim2ae.ops.window_attention``), with Swin's relative-po
 Shifted windows follow the official rule: window id ``(c + (ws − shift) % ws) // ws``, shift
 ``ws // 2`` on odd blocks, no cyclic roll; a stage whose grid is not larger than the window uses one
 window of ``min(h, w)`` and no shift (as Swin). Patch merging gathers each token's own 2×2 block
-through an explicit 2-D index map (fix of official bug §10.1).
+through an explicit 2-D index map (fix of official bug §10.1). Drop-path (``cfg.drop_path``, training
+only) drops a block's residual branches per image, at rates linearly spaced over all blocks (mmdet).
 
 Parameter names follow the Microsoft Swin layout: ``patch_embed.proj``, ``patch_embed.norm``,
 ``layers.{i}.blocks.{j}.{norm1,attn.qkv,attn.proj,attn.relative_position_bias_table,norm2,mlp.fc1,mlp.fc2}``,
@@ -100,6 +101,30 @@ def merge_children(
     return torch.stack([pn, py // 2, px // 2], dim=1), children
 
 
+def drop_path_rates(drop_path: float, depths: tuple[int, ...]) -> tuple[tuple[float, ...], ...]:
+    """Per-stage, per-block stochastic-depth rates: ``linspace(0, drop_path, sum(depths))`` split by stage
+    (mmdet / timm Swin: 0 at the first block, ``drop_path`` at the last)."""
+    rates = torch.linspace(0.0, drop_path, sum(depths), dtype=torch.float64).tolist()
+    bounds = [sum(depths[:i]) for i in range(len(depths) + 1)]
+    return tuple(tuple(rates[a:b]) for a, b in zip(bounds[:-1], bounds[1:]))
+
+
+def drop_path_tokens(x: torch.Tensor, image: torch.Tensor, num_images: int, rate: float) -> torch.Tensor:
+    """Stochastic depth on ragged tokens: each image's branch is zeroed with probability ``rate``, else
+    scaled by ``1 / (1 − rate)`` (expectation kept), one draw per image (timm/mmdet ``DropPath`` per sample).
+
+    Args:
+        x (L, C) a residual branch's output; image (L,) int64 the image of each token.
+    Returns:
+        (L, C), a new tensor (``x`` itself when ``rate`` is 0).
+    """
+    if rate <= 0.0:
+        return x
+    keep = 1.0 - rate
+    scale = torch.empty(num_images, dtype=x.dtype, device=x.device).bernoulli_(keep).div_(keep)
+    return x * scale.index_select(0, image)[:, None]
+
+
 # ---- modules, leaf to root ---------------------------------------------------------------------------
 @dataclass(frozen=True)
 class CameraEncoding:
@@ -145,6 +170,7 @@ class StageLayout:
     grid_hw: tuple[int, int]
     plans: tuple[WindowPlan, WindowPlan]  # (regular, shifted)
     rel_index: tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]]
+    num_images: int
 
 
 class PatchEmbed(nn.Module):
@@ -215,12 +241,16 @@ class WindowAttention(nn.Module):
 
 
 class SwinBlock(nn.Module):
-    """Pre-norm Swin block: x + W-MSA(LN(x)), then x + MLP(LN(x)); ``shifted`` picks the layout."""
+    """Pre-norm Swin block: x + W-MSA(LN(x)), then x + MLP(LN(x)); ``shifted`` picks the layout.
+
+    ``drop_path``: in training, each residual branch is dropped per image with this probability
+    (:func:`drop_path_tokens`); an identity in eval mode."""
 
     def __init__(self, dim: int, num_heads: int, window: int, mlp_ratio: float, qkv_bias: bool, eps: float,
-                 shifted: bool) -> None:
+                 shifted: bool, drop_path: float = 0.0) -> None:
         super().__init__()
         self.shifted = shifted
+        self.drop_path = float(drop_path)
         self.norm1 = nn.LayerNorm(dim, eps=eps)
         self.attn = WindowAttention(dim, num_heads, window, qkv_bias)
         self.norm2 = nn.LayerNorm(dim, eps=eps)
@@ -228,8 +258,11 @@ class SwinBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, layout: StageLayout) -> torch.Tensor:
         k = 1 if self.shifted else 0
-        x = x + self.attn(self.norm1(x), layout.coords_nyx[:, 1:], layout.plans[k], layout.rel_index[k])
-        return x + self.mlp(self.norm2(x))
+        rate = self.drop_path if self.training else 0.0
+        image = layout.coords_nyx[:, 0]
+        branch = self.attn(self.norm1(x), layout.coords_nyx[:, 1:], layout.plans[k], layout.rel_index[k])
+        x = x + drop_path_tokens(branch, image, layout.num_images, rate)
+        return x + drop_path_tokens(self.mlp(self.norm2(x)), image, layout.num_images, rate)
 
 
 class PatchMerging(nn.Module):
@@ -252,9 +285,10 @@ class SwinStage(nn.Module):
     def __init__(self, cfg: CameraConfig, stage: int) -> None:
         super().__init__()
         dim = cfg.stage_dim(stage)
+        rates = drop_path_rates(cfg.drop_path, cfg.depths)[stage]
         self.blocks = nn.ModuleList(
             SwinBlock(dim, cfg.num_heads[stage], cfg.window_size, cfg.mlp_ratio, cfg.qkv_bias, cfg.norm_eps,
-                      shifted=j % 2 == 1)
+                      shifted=j % 2 == 1, drop_path=rates[j])
             for j in range(cfg.depths[stage])
         )
         self.downsample = PatchMerging(dim, cfg.norm_eps) if stage < cfg.num_stages - 1 else None
@@ -317,7 +351,7 @@ class MaskedSwin(nn.Module):
                 relative_position_index(coords_nyx[:, 1:], b.token_index, cfg.window_size).flatten()
                 for b in plan.buckets
             ))
-        return StageLayout(coords_nyx, grid_hw, (plans[0], plans[1]), (rel[0], rel[1]))
+        return StageLayout(coords_nyx, grid_hw, (plans[0], plans[1]), (rel[0], rel[1]), num_images)
 
     def forward(self, imgs: torch.Tensor, mask: torch.Tensor | None = None) -> CameraEncoding:
         """Encode the visible parts of the images.
