@@ -2,6 +2,11 @@
 
 - The official pre-training export (``convert.py`` output: ``encoders.lidar.*``, ``encoders.camera.backbone.*``,
   ``fuser.*``) becomes an ``unim2ae export`` file (``OUT`` = ``FILE.safetensors``) for ``finetune --init``.
+- The FULL official pre-training checkpoint (``epoch_200.pth``: SST decoder, reconstruction heads, VolumeTransform,
+  MMIM, camera decoder, ...) maps onto the whole pre-training model (``--preset`` picks its sizes): with ``OUT`` a
+  directory it becomes a pre-training run directory (``config.yaml`` + one checkpoint) that ``unim2ae visualize
+  --checkpoint OUT`` and ``unim2ae export --checkpoint OUT`` read; with ``OUT`` = ``FILE.safetensors`` it becomes
+  an ``unim2ae export`` of its transferable parts directly. The occupancy head's class is flipped (fidelity L1).
 - An official fine-tuned detector (TransFusion-L-SST / BEVFusion-SST, mmdet3d 0.x names) becomes a fine-tuning run
   directory (``OUT``) with one checkpoint and its config, for ``unim2ae evaluate --checkpoint OUT`` and
   ``visualize``; choose the detector with ``--preset/--modalities/--fuser`` (default: the paper LiDAR-only one).
@@ -14,7 +19,8 @@ you trust: unpickling can run code).
 
 from __future__ import annotations
 
-HELP = "convert an official UniM2AE checkpoint (pre-training export or fine-tuned detector) to this project's names"
+HELP = ("convert an official UniM2AE checkpoint (pre-training checkpoint or export, fine-tuned detector) to this "
+        "project's names")
 
 
 def add_arguments(parser) -> None:
@@ -22,7 +28,8 @@ def add_arguments(parser) -> None:
 
     parser.add_argument("checkpoint", help="official .pth (mmcv) or .safetensors")
     parser.add_argument("--out", required=True,
-                        help="FILE.safetensors for a pre-training export; a run directory for a detector")
+                        help="FILE.safetensors for a pre-training export; a run directory for a detector; either for "
+                             "a full pre-training checkpoint")
     parser.add_argument("--trust-pickle", action="store_true",
                         help="allow an unrestricted unpickle of the .pth (runs code from the file: trusted files only)")
     parser.add_argument("--preset", choices=tuple(PRESETS), default="paper", help="detector preset (default paper)")
@@ -34,14 +41,21 @@ def run(args) -> int:
     from pathlib import Path
 
     from unim2ae.downstream.interop import InteropError
-    from unim2ae.downstream.interop.convert import DETECTOR_LAYOUT, detect_layout, read_official
+    from unim2ae.downstream.interop.convert import (
+        DETECTOR_LAYOUT,
+        PRETRAIN_FULL_LAYOUT,
+        detect_layout,
+        read_official,
+    )
     from unim2ae.train.checkpoint import write_atomic
 
     try:
         sd = read_official(args.checkpoint, args.trust_pickle)
         layout = detect_layout(sd)
         out = Path(args.out)
-        report = (_import_detector if layout == DETECTOR_LAYOUT else _import_export)(args, sd, out)
+        importer = {DETECTOR_LAYOUT: _import_detector, PRETRAIN_FULL_LAYOUT: _import_pretraining}.get(layout,
+                                                                                                   _import_export)
+        report = importer(args, sd, out)
     except (InteropError, OSError, ValueError) as e:
         print(f"import-official: FAILED: {e}")
         return 1
@@ -74,6 +88,39 @@ def _import_export(args, sd, out):
         raise ValueError(f"{args.checkpoint}: none of its tensors fit the {args.preset} pre-training model")
     export_parts(model, parts, out, info={"imported_from": str(args.checkpoint), "layout": "official export",
                                           "missing": list(report.missing)})
+    return report
+
+
+def _import_pretraining(args, sd, out):
+    """The full pre-training checkpoint -> a pre-training run directory, or an export of its transferable parts."""
+    import torch
+
+    from unim2ae.commands.export import TRANSFER_PARTS
+    from unim2ae.downstream.interop.convert import official_pretrain_to_ours
+    from unim2ae.train import run_config as rc
+    from unim2ae.train.checkpoint import latest_checkpoint, save_checkpoint, state_dict_for_saving
+    from unim2ae.train.export import export_parts
+
+    cfg = rc.run_preset(args.preset)
+    model = rc.build_model(cfg)
+    mapped, report = official_pretrain_to_ours(sd, model, str(args.checkpoint))
+    if not mapped:
+        raise ValueError(f"{args.checkpoint}: none of its tensors fit the {args.preset} pre-training model")
+    model.load_state_dict(mapped, strict=False)
+    info = {"imported_from": str(args.checkpoint), "layout": "official pre-training checkpoint",
+            "missing": list(report.missing)}
+    if out.suffix == ".safetensors":
+        parts = {name: path for name, path in TRANSFER_PARTS.items()
+                 if any(k.startswith(path + ".") for k in mapped)}
+        export_parts(model, parts, out, info=info)
+        return report
+    if latest_checkpoint(out / "checkpoints") is not None:
+        raise ValueError(f"{out} already holds a run; choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    text = rc.dumps(cfg)
+    (out / "config.yaml").write_text(text)
+    with torch.no_grad():
+        save_checkpoint(out / "checkpoints", 0, state_dict_for_saving(model), info, text, 1)
     return report
 
 

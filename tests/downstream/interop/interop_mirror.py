@@ -413,6 +413,96 @@ class MMIMEncoder(nn.Module):
             self.layers.append(layer)
 
 
+def _gn_conv3d(cin: int, cout: int, groups: int, deconv: bool = False) -> list[nn.Module]:
+    conv = nn.ConvTranspose3d(cin, cout, 2, stride=2, bias=False) if deconv else nn.Conv3d(cin, cout, 3, padding=1,
+                                                                                              bias=False)
+    return [conv, nn.GroupNorm(groups, cout), nn.ReLU(True)]
+
+
+class OfficialPretrainUniM2AE(nn.Module):
+    """The official pre-training ``UniM2AE`` (``Pretrain/mmdet3d/models/detectors/unim2ae.py``) sized by our
+    :class:`~unim2ae.config.ModelConfig`:
+
+    - ``voxel_encoder`` DynamicVFE, ``backbone`` SSTv2 (no attached convs), ``neck`` SSTv2Decoder (``block_list``
+      + ``mask_token (1, d)``), ``deblock_lidar`` (Conv3d k3 s1 p1 no bias, GN, ReLU), ``bbox_head``
+      ReconstructionHead (``conv_occupied / conv_num_points / conv_chamfer``: 1x1 Conv1d);
+    - ``camera_encoder.backbone.encoder`` the Microsoft-named Swin; ``camera_encoder.vtransform`` VolumeTransform:
+      ``mask_token (1, 1, C)``, ``volume_embedding`` (rows z-major), ``transfer_conv.0``, ``level_embeds``,
+      ``cams_embeds``, ``deblock_camera`` (ConvTranspose3d k2 s2, GN, ReLU, Conv3d, GN, ReLU),
+      ``volume_encoder.layers.{i}`` volumeLayers: ``attentions.0`` BEVFormer SCA (``deformable_attention.{
+      sampling_offsets, attention_weights, value_proj}``, ``output_proj``), ``ffns.0.layers``, ``norms.{0, 1}``,
+      ``deblock.{k}`` (Conv3d, GN, ReLU) x 2;
+    - ``fusion_module`` MMIM: ``level_encoding``, ``fusion_encoder`` (the MMIM layers), ``proj_cam_downsample``
+      (1x1 Conv2d); ``camera_decoder`` MAESwinDecoder: ``decoder_embed``, ``mask_token``, ``decoder_pos_embed``
+      (fixed), ``decoder_blocks`` (timm ``Block``: ``norm1, attn.{qkv, proj}, norm2, mlp.{fc1, fc2}``),
+      ``decoder_norm``, ``decoder_pred``.
+    """
+
+    def __init__(self, cfg, camera_grid_cells: int, decoder_tokens: int):
+        super().__init__()
+        lc, cam, f = cfg.lidar, cfg.camera, cfg.fusion
+        d, V, D, G = lc.d_model, f.volume_dim, f.camera_dim, f.norm_groups
+        self.voxel_encoder = DynamicVFE(lc.point_features, lc.vfe_channels)
+        self.backbone = SSTv2(d, lc.num_heads, lc.ffn_dim, lc.encoder_blocks, attached=0)
+        self.neck = SSTv2(d, lc.num_heads, lc.ffn_dim, lc.decoder_blocks, attached=0)
+        self.neck.mask_token = nn.Parameter(torch.zeros(1, d))
+        self.deblock_lidar = nn.Sequential(nn.Conv3d(d, V, 3, padding=1, bias=False), nn.GroupNorm(G, V),
+                                           nn.ReLU(True))
+        self.bbox_head = nn.Module()
+        self.bbox_head.conv_occupied = nn.Conv1d(V, 1, 1)
+        self.bbox_head.conv_num_points = nn.Conv1d(V, 1, 1)
+        self.bbox_head.conv_chamfer = nn.Conv1d(V, lc.num_chamfer_points * 3, 1)
+        vt = nn.Module()
+        vt.mask_token = nn.Parameter(torch.zeros(1, 1, cam.out_dim))
+        vt.volume_embedding = nn.Embedding(camera_grid_cells, D)
+        vt.transfer_conv = nn.Sequential(nn.Conv2d(cam.out_dim, D, 1), nn.ReLU(True))
+        vt.level_embeds, vt.cams_embeds = nn.Parameter(torch.zeros(1, D)), nn.Parameter(torch.zeros(f.num_cameras, D))
+        vt.deblock_camera = nn.Sequential(*_gn_conv3d(D, D, G, deconv=True), *_gn_conv3d(D, V, G))
+        vt.volume_encoder = nn.Module()
+        vt.volume_encoder.layers = nn.ModuleList()
+        H, P = f.camera_heads, f.camera_points
+        for _ in range(f.camera_layers):
+            layer = nn.Module()
+            sca = nn.Module()
+            sca.deformable_attention = nn.Module()
+            sca.deformable_attention.sampling_offsets = nn.Linear(D, H * P * f.camera_z_anchors * 2)
+            sca.deformable_attention.attention_weights = nn.Linear(D, H * P * f.camera_z_anchors)
+            sca.deformable_attention.value_proj = nn.Linear(D, D)
+            sca.output_proj = nn.Linear(D, D)
+            layer.attentions = nn.ModuleList([sca])
+            ffn = nn.Module()
+            ffn.layers = nn.Sequential(nn.Sequential(nn.Linear(D, f.camera_ffn_dim), nn.ReLU(), nn.Dropout()),
+                                       nn.Linear(f.camera_ffn_dim, D))
+            layer.ffns = nn.ModuleList([ffn])
+            layer.norms = nn.ModuleList([nn.LayerNorm(D), nn.LayerNorm(D)])
+            layer.deblock = nn.ModuleList(nn.Sequential(*_gn_conv3d(D, D, G)) for _ in range(2))
+            vt.volume_encoder.layers.append(layer)
+        swin = nn.Module()
+        swin.encoder = MicrosoftSwin(cam)
+        self.camera_encoder = nn.ModuleDict({"backbone": swin, "vtransform": vt})
+        self.fusion_module = nn.Module()
+        self.fusion_module.level_encoding = nn.Embedding(2, V)
+        self.fusion_module.fusion_encoder = MMIMEncoder(f, 2)
+        self.fusion_module.proj_cam_downsample = nn.Conv2d(V, cam.out_dim, 1)
+        dec, E = nn.Module(), cam.decoder_dim
+        dec.decoder_embed = nn.Linear(cam.out_dim, E)
+        dec.mask_token = nn.Parameter(torch.zeros(1, 1, E))
+        dec.decoder_pos_embed = nn.Parameter(torch.zeros(1, decoder_tokens, E), requires_grad=False)
+        dec.decoder_blocks = nn.ModuleList()
+        hidden = int(E * cam.decoder_mlp_ratio)
+        for _ in range(cam.decoder_depth):
+            b = nn.Module()
+            b.norm1, b.norm2 = nn.LayerNorm(E, eps=1e-6), nn.LayerNorm(E, eps=1e-6)
+            b.attn = nn.Module()
+            b.attn.qkv, b.attn.proj = nn.Linear(E, 3 * E), nn.Linear(E, E)
+            b.mlp = nn.Module()
+            b.mlp.fc1, b.mlp.fc2 = nn.Linear(E, hidden), nn.Linear(hidden, E)
+            dec.decoder_blocks.append(b)
+        dec.decoder_norm = nn.LayerNorm(E, eps=1e-6)
+        dec.decoder_pred = nn.Linear(E, cam.stride**2 * cam.in_chans)
+        self.camera_decoder = dec
+
+
 def official_convert(pre: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """What ``convert.py`` does (official-unim2ae §9.1), written out: prefixes, ``layers.`` -> ``stages.``,
     ``.attn.`` -> ``.attn.w_msa.``, ``patch_embed.proj`` -> ``projection``, ``mlp.fc1/fc2`` -> ``ffn.layers.0.0/1``;

@@ -11,6 +11,10 @@
   backbone}``, ``encoders.camera.backbone`` in mmdet Swin names, ``fuser``) into the names of
   :class:`~unim2ae.models.unim2ae.UniM2AE` and of our export (``lidar.vfe``, ``lidar.encoder``, ``camera``,
   ``mmim``), which the detectors share.
+- :func:`official_pretrain_to_ours`: the FULL official pre-training checkpoint (``epoch_200.pth``: ``voxel_encoder``,
+  ``backbone``, ``neck`` (SST decoder), ``deblock_lidar``, ``bbox_head``, ``camera_encoder.{backbone, vtransform}``,
+  ``fusion_module``, ``camera_decoder``) into :class:`~unim2ae.models.unim2ae.UniM2AE`, every module, the
+  occupancy head's class flipped.
 - :func:`load_official`: read a ``.pth`` (``torch.load(weights_only=True)``; mmcv's ``{"state_dict", "meta"}``
   unwrapped) or ``.safetensors``, map it, load it, return the report.
 """
@@ -37,11 +41,16 @@ from unim2ae.downstream.interop.tables import (
     mmdet_swin_rules,
     mmim_detector_rules,
     mmim_rules,
+    pretrain_full_rules,
     transfusion_head_rules,
 )
 
 DETECTOR_LAYOUT = "official detector checkpoint"
 PRETRAIN_LAYOUT = "official pre-training export"
+PRETRAIN_FULL_LAYOUT = "official pre-training checkpoint"
+# top-level modules only the full pre-training model has
+PRETRAIN_FULL_MODULES: tuple[str, ...] = ("bbox_head.", "camera_encoder.", "fusion_module.", "camera_decoder.",
+                                          "neck.block_list.")
 # our modules the pre-training export can fill (names shared by UniM2AE, our export and the detectors)
 PRETRAIN_PREFIXES: tuple[str, ...] = ("lidar.vfe.", "lidar.encoder.", "camera.", "mmim.")
 # what convert.py never exports although our modules have it (official-unim2ae §9.1)
@@ -115,6 +124,23 @@ def official_pretrain_export_to_ours(
     return report_against(mapping, own, source, PRETRAIN_LAYOUT)
 
 
+def official_pretrain_to_ours(
+    sd: Mapping[str, torch.Tensor], model: nn.Module, source: str = "<state_dict>"
+) -> tuple[dict[str, torch.Tensor], InteropReport]:
+    """Map the full official pre-training checkpoint onto ``model`` (a :class:`~unim2ae.models.unim2ae.UniM2AE`).
+
+    Returns:
+        (our key -> tensor, only keys ``model`` has; the report: ``missing`` = our tensors without a source,
+        ``unmapped`` = official tensors without a counterpart, ``ignored`` = derived / unused ones).
+    Raises:
+        InteropError: a shape mismatch (another config: build ``model`` with the checkpoint's sizes).
+    """
+    to_volume = getattr(model, "camera_to_volume", None)
+    grid = to_volume.camera_grid.grid_size if to_volume is not None else None
+    return report_against(apply_rules(sd, pretrain_full_rules(grid)), model.state_dict(), source,
+                          PRETRAIN_FULL_LAYOUT)
+
+
 # ---- files -----------------------------------------------------------------------------------------------
 def read_official(path: str | Path, trust_pickle: bool = False) -> dict[str, torch.Tensor]:
     """The tensors of an official ``.pth`` (mmcv ``{"state_dict": ..., "meta": ...}`` or a bare state_dict) or a
@@ -144,11 +170,14 @@ def read_official(path: str | Path, trust_pickle: bool = False) -> dict[str, tor
 
 
 def detect_layout(keys) -> str:
-    """:data:`DETECTOR_LAYOUT` when the keys hold a detection head or BEV decoder, :data:`PRETRAIN_LAYOUT` when
-    they hold only encoders / the fuser."""
+    """:data:`DETECTOR_LAYOUT` when the keys hold a detection head or BEV decoder, :data:`PRETRAIN_FULL_LAYOUT`
+    when they hold a module only the pre-training model has, :data:`PRETRAIN_LAYOUT` when they hold only encoders /
+    the fuser."""
     keys = list(keys)
     if any(k.startswith(("heads.", "decoder.")) for k in keys):
         return DETECTOR_LAYOUT
+    if any(k.startswith(PRETRAIN_FULL_MODULES) for k in keys):
+        return PRETRAIN_FULL_LAYOUT
     if keys and all(k.startswith(("encoders.", "fuser.")) for k in keys):
         return PRETRAIN_LAYOUT
     raise InteropError(f"not an official UniM²AE checkpoint: top-level names {sorted({k.split('.')[0] for k in keys})}")
@@ -159,7 +188,8 @@ def load_official(model: nn.Module, path: str | Path, trust_pickle: bool = False
     """Read, map and load an official checkpoint into ``model`` (in place); return the report.
 
     Args:
-        layout: :data:`DETECTOR_LAYOUT` or :data:`PRETRAIN_LAYOUT`; None detects it from the keys.
+        layout: :data:`DETECTOR_LAYOUT`, :data:`PRETRAIN_LAYOUT` or :data:`PRETRAIN_FULL_LAYOUT`; None detects it
+            from the keys.
         strict: raise when any of the model's tensors in scope stays without a source (``report.missing``).
     """
     sd = read_official(path, trust_pickle)
@@ -168,6 +198,8 @@ def load_official(model: nn.Module, path: str | Path, trust_pickle: bool = False
         mapped, report = official_detector_state_dict_to_ours(sd, model, str(path))
     elif layout == PRETRAIN_LAYOUT:
         mapped, report = official_pretrain_export_to_ours(sd, model, str(path))
+    elif layout == PRETRAIN_FULL_LAYOUT:
+        mapped, report = official_pretrain_to_ours(sd, model, str(path))
     else:
         raise InteropError(f"unknown layout {layout!r}")
     if not mapped:

@@ -33,7 +33,15 @@ from unim2ae.downstream.interop.rules import (
     WEIGHT_ONLY,
     KeyRule,
 )
-from unim2ae.downstream.interop.transforms import official_dim_to_ours, official_rot_to_ours, unfold_merge_to_ours
+from unim2ae.downstream.interop.transforms import (
+    conv1d_to_linear,
+    flatten_token,
+    negated_conv1d_to_linear,
+    official_dim_to_ours,
+    official_rot_to_ours,
+    unfold_merge_to_ours,
+    z_major_queries_to_x_major,
+)
 
 # the official config's object_classes (Finetune/bevfusion/configs/nuscenes/default.yaml), the heatmap's channel order
 OFFICIAL_OBJECT_CLASSES: tuple[str, ...] = (
@@ -225,3 +233,94 @@ def mmim_detector_rules() -> tuple[KeyRule, ...]:
     rules += _conv_bn_sequence("deblock_fusion", "deblock_fusion.layers", (0, 3, 6), (1, 4, 7), WEIGHT_ONLY)
     rules.append(KeyRule("level_encoding", "mmim.level_encoding", WEIGHT_ONLY))
     return tuple(rules) + mmim_rules("fuser.", "mmim.")
+
+
+# ---- the full official pre-training checkpoint (Pretrain/mmdet3d/models/detectors/unim2ae.py) -------------
+def sst_block_rules(official: str, ours: str) -> tuple[KeyRule, ...]:
+    """SSTv2 ``block_list.{i}.encoder_list.{j}`` -> our ``blocks.{i}.layers.{j}`` (encoder and decoder alike)."""
+    sst, our = f"{official}block_list.{{i}}.encoder_list.{{j}}", f"{ours}blocks.{{i}}.layers.{{j}}"
+    return (
+        KeyRule(f"{sst}.win_attn.self_attn", f"{our}.self_attn", MULTIHEAD_ATTENTION),
+        *(KeyRule(f"{sst}.{m}", f"{our}.{m}", LINEAR) for m in ("linear1", "linear2")),
+        *(KeyRule(f"{sst}.{m}", f"{our}.{m}", NORM) for m in ("norm1", "norm2")),
+    )
+
+
+def microsoft_swin_rules(official: str, ours: str) -> tuple[KeyRule, ...]:
+    """The pre-training Swin (Microsoft names, the same as ours; PatchMerging in our child order, no reorder)."""
+    blk, ob = f"{official}layers.{{i}}.blocks.{{j}}", f"{ours}layers.{{i}}.blocks.{{j}}"
+    return (
+        KeyRule(f"{official}patch_embed.proj", f"{ours}patch_embed.proj", LINEAR),
+        KeyRule(f"{official}patch_embed.norm", f"{ours}patch_embed.norm", NORM),
+        *(KeyRule(f"{blk}.{m}", f"{ob}.{m}", NORM) for m in ("norm1", "norm2")),
+        *(KeyRule(f"{blk}.{m}", f"{ob}.{m}", LINEAR) for m in ("attn.qkv", "attn.proj", "mlp.fc1", "mlp.fc2")),
+        KeyRule(f"{blk}.attn", f"{ob}.attn", ("relative_position_bias_table",)),
+        KeyRule(f"{blk}.attn", None, ("relative_position_index",),
+                note="derived index buffer; ours computes it from the token coordinates"),
+        KeyRule(f"{official}layers.{{i}}.downsample.reduction", f"{ours}layers.{{i}}.downsample.reduction",
+                WEIGHT_ONLY),
+        KeyRule(f"{official}layers.{{i}}.downsample.norm", f"{ours}layers.{{i}}.downsample.norm", NORM),
+        KeyRule(f"{official}norm", f"{ours}norm", NORM),
+    )
+
+
+def pretrain_full_rules(camera_grid_xyz: tuple[int, int, int] | None) -> tuple[KeyRule, ...]:
+    """Every module of the official pre-training ``UniM2AE`` -> :class:`~unim2ae.models.unim2ae.UniM2AE`.
+
+    Args:
+        camera_grid_xyz: our camera query grid ``(X, Y, Z)`` (reorders the ``volume_embedding`` rows); None: the
+            volume queries are left unmapped (a LiDAR-only model).
+    """
+    ct, cv = "camera_encoder.vtransform.", "camera_to_volume."
+    vl, ol = f"{ct}volume_encoder.layers.{{i}}", f"{cv}layers.{{i}}"
+    squeeze = dict(transform=conv1d_to_linear, note="1x1 Conv1d (O, I, 1) -> Linear (O, I)")
+    msda = tuple(f"{m}.{t}" for m in ("sampling_offsets", "attention_weights", "value_proj") for t in LINEAR)
+    blk, ob = "camera_decoder.decoder_blocks.{i}", "camera_decoder.blocks.{i}"
+    rules = [
+        # LiDAR: VFE + SST encoder, the SST decoder (masked / fake voxels get its mask token), volume, heads
+        *lidar_encoder_rules("", "lidar."),
+        *sst_block_rules("neck.", "lidar_decoder."),
+        KeyRule("neck", "lidar_decoder", ("mask_token",)),
+        KeyRule("deblock_lidar.0", "lidar_to_volume.conv", WEIGHT_ONLY),
+        KeyRule("deblock_lidar.1", "lidar_to_volume.norm", NORM),
+        KeyRule("bbox_head.conv_occupied", "lidar_heads.occupancy", LINEAR, transform=negated_conv1d_to_linear,
+                note="occupancy class flipped (fidelity L1): weight and bias negated; Conv1d -> Linear"),
+        KeyRule("bbox_head.conv_num_points", "lidar_heads.num_points", LINEAR, **squeeze),
+        KeyRule("bbox_head.conv_chamfer", "lidar_heads.points", LINEAR, **squeeze),
+        # camera: the Swin, the token grid's mask token, VolumeTransform
+        *microsoft_swin_rules("camera_encoder.backbone.encoder.", "camera."),
+        KeyRule(ct.rstrip("."), "camera_grid", ("mask_token",), transform=flatten_token,
+                note="mask token (1, 1, C) -> (C,)"),
+        KeyRule(f"{ct}transfer_conv.0", f"{cv}transfer.0", LINEAR),
+        KeyRule(ct.rstrip("."), cv.rstrip("."), ("cams_embeds", "level_embeds")),
+        KeyRule(f"{vl}.attentions.0.deformable_attention", f"{ol}.cross_attn.attn", msda),
+        KeyRule(f"{vl}.attentions.0.output_proj", f"{ol}.cross_attn.attn.output_proj", LINEAR),
+        KeyRule(f"{vl}.ffns.0.layers.0.0", f"{ol}.ffn.0", LINEAR),
+        KeyRule(f"{vl}.ffns.0.layers.1", f"{ol}.ffn.3", LINEAR),
+        KeyRule(f"{vl}.norms.0", f"{ol}.norm1", NORM),
+        KeyRule(f"{vl}.norms.1", f"{ol}.norm2", NORM),
+        KeyRule(f"{vl}.deblock.{{k}}.0", f"{ol}.conv.{{n}}", WEIGHT_ONLY,
+                fields=lambda f: {"i": f["i"], "n": 3 * f["k"]}),
+        KeyRule(f"{vl}.deblock.{{k}}.1", f"{ol}.conv.{{n}}", NORM, fields=lambda f: {"i": f["i"], "n": 3 * f["k"] + 1}),
+        *(KeyRule(f"{ct}deblock_camera.{n}", f"{cv}deblock.{n}", WEIGHT_ONLY) for n in (0, 3)),
+        *(KeyRule(f"{ct}deblock_camera.{n}", f"{cv}deblock.{n}", NORM) for n in (1, 4)),
+        # MMIM, the volume -> image projection
+        *mmim_rules("fusion_module.fusion_encoder.", "mmim."),
+        KeyRule("fusion_module.level_encoding", "mmim.level_encoding", WEIGHT_ONLY),
+        KeyRule("fusion_module.proj_cam_downsample", "volume_to_image.proj", LINEAR),
+        # camera decoder (MAESwinDecoder, timm Blocks)
+        KeyRule("camera_decoder.decoder_embed", "camera_decoder.embed", LINEAR),
+        *(KeyRule(f"{blk}.{m}", f"{ob}.{m}", NORM) for m in ("norm1", "norm2")),
+        *(KeyRule(f"{blk}.{m}", f"{ob}.{m}", LINEAR) for m in ("attn.qkv", "attn.proj", "mlp.fc1", "mlp.fc2")),
+        KeyRule("camera_decoder.decoder_norm", "camera_decoder.norm", NORM),
+        KeyRule("camera_decoder.decoder_pred", "camera_decoder.pred", LINEAR),
+        KeyRule("camera_decoder", None, ("mask_token",),
+                note="never used: the official decoder appends ids_restore - tokens = 0 mask tokens (§3.2)"),
+        KeyRule("camera_decoder", None, ("decoder_pos_embed",),
+                note="fixed 2-D sin-cos table (requires_grad=False); ours computes the same MAE formula"),
+    ]
+    if camera_grid_xyz is not None:
+        rules.append(KeyRule(f"{ct}volume_embedding", f"{cv}queries", WEIGHT_ONLY,
+                             transform=z_major_queries_to_x_major(camera_grid_xyz),
+                             note="volume queries: rows (z, y, x)-major -> x-major"))
+    return tuple(rules)

@@ -56,3 +56,32 @@ def unfold_merge_to_ours(tensor: str, value: torch.Tensor) -> torch.Tensor:
     # (..., C, 4) indexed [c, p] -> (..., 4, C) indexed [m, c] with p = UNFOLD_POSITION[m]
     by_position = value.reshape(*lead, C, 4).index_select(-1, torch.tensor(UNFOLD_POSITION, device=value.device))
     return by_position.transpose(-1, -2).reshape(*lead, 4 * C)
+
+
+def conv1d_to_linear(tensor: str, value: torch.Tensor) -> torch.Tensor:
+    """A 1x1 ``Conv1d`` weight ``(O, I, 1)`` -> ``nn.Linear`` ``(O, I)``; a bias as it is."""
+    return value[..., 0] if tensor == "weight" else value
+
+
+def negated_conv1d_to_linear(tensor: str, value: torch.Tensor) -> torch.Tensor:
+    """The occupancy head (docs/fidelity.md L1): the official logit is for "fake / empty" and ours for "real",
+    ``logit_ours = -logit_official``, so weight and bias are negated (and the 1x1 Conv1d becomes a Linear)."""
+    return -conv1d_to_linear(tensor, value)
+
+
+def flatten_token(tensor: str, value: torch.Tensor) -> torch.Tensor:
+    """A ``(1, 1, C)`` mask token -> ``(C,)``."""
+    return value.reshape(-1)
+
+
+def z_major_queries_to_x_major(grid_xyz: tuple[int, int, int]):
+    """``VolumeTransform.volume_embedding`` rows are ordered ``(z, y, x)`` (row ``(iz * Y + iy) * X + ix``; the
+    official reshape is ``(B, Z, H=Y, W=X, C)``); ours are x-major (row ``(ix * Y + iy) * Z + iz``)."""
+    X, Y, Z = grid_xyz
+
+    def transform(tensor: str, value: torch.Tensor) -> torch.Tensor:
+        if value.shape[0] != X * Y * Z:
+            raise ValueError(f"volume queries: {value.shape[0]} rows, the camera grid has {X}x{Y}x{Z} cells")
+        return value.reshape(Z, Y, X, -1).permute(2, 1, 0, 3).reshape(X * Y * Z, -1)
+
+    return transform
