@@ -8,12 +8,16 @@ drawn from ``--seed``.
 Detection, per sample: ``det_bev_<i>.png`` (predicted boxes by class over the points, ground truth in black) and
 ``det_cam_<i>.png`` (both projected into the six cameras); predictions below ``--score-threshold`` are not drawn.
 
-Both: ``loss_curve.png`` from the run's ``metrics.jsonl``. Samples use the deterministic test pipeline.
+Segmentation, per sample: ``seg_<i>.png`` (per map class, the ground-truth raster beside the predicted
+probability, over the points; x to the right, y up).
+
+All: ``loss_curve.png`` from the run's ``metrics.jsonl``. Samples use the deterministic test pipeline.
 """
 
 from __future__ import annotations
 
-HELP = "write pictures of a checkpoint: reconstructions (pre-training) or boxes (detection), and the loss curve"
+HELP = ("write pictures of a checkpoint: reconstructions (pre-training), boxes (detection) or map rasters "
+        "(segmentation), and the loss curve")
 
 
 def add_arguments(parser) -> None:
@@ -173,6 +177,36 @@ def run_detection(args, ck) -> int:
     return _finish(args, ck, written, "detection fine-tuning loss")
 
 
+def run_segmentation(args, ck) -> int:
+    """``seg_<i>.png`` per sample: each map class's ground truth beside the predicted probability
+    (:mod:`unim2ae.viz_segmentation`)."""
+    import dataclasses
+
+    from unim2ae import viz_segmentation
+    from unim2ae.config import ConfigError
+    from unim2ae.data.errors import DataError
+    from unim2ae.downstream import run_config as frc
+    from unim2ae.train.checkpoint import CheckpointError, load_weights
+
+    try:
+        cfg = frc.loads_any(ck.config_yaml, f"{ck.path}/config.yaml")
+        src = cfg.source
+        src = dataclasses.replace(src, root=args.data or src.root, version=args.version or src.version,
+                                  split=src.split if args.split is None else args.split)
+        cfg = dataclasses.replace(cfg, source=src)
+        dataset = frc.build_segmentation_dataset(cfg, train=False)
+        model = frc.build_segmenter(cfg)
+        load_weights(model, ck.weights, ck.path)
+    except (ConfigError, CheckpointError, DataError, KeyError, ValueError) as e:
+        print(f"visualize: {e}")
+        return 2
+    model.eval()
+    written = []
+    for i in range(args.first, min(len(dataset), args.first + args.samples)):
+        written += viz_segmentation.draw_sample(model, cfg, dataset[i], args.out, str(i))
+    return _finish(args, ck, written, "segmentation fine-tuning loss")
+
+
 def _finish(args, ck, written: list, what: str) -> int:
     from pathlib import Path
 
@@ -208,6 +242,8 @@ def run(args) -> int:
         meta = yaml.safe_load(ck.config_yaml)
         if isinstance(meta, dict) and meta.get("task") == "detection":
             return run_detection(args, ck)
+        if isinstance(meta, dict) and meta.get("task") == "segmentation":
+            return run_segmentation(args, ck)
         cfg = rc.loads(ck.config_yaml, f"{ck.path}/config.yaml")
         src = cfg.source
         src = dataclasses.replace(src, root=args.data or src.root, version=args.version or src.version,
