@@ -25,6 +25,8 @@ class DataConfig:
         test_resize: the deterministic resize of the test setting (crop centred horizontally).
         bot_pct_lim: fraction of the resized height cut from the bottom, ``U(lo, hi)`` (0 = keep bottom).
         flip_prob: per-camera horizontal flip probability (training).
+        rot_lim_deg: per-camera image rotation ``U(lo, hi)`` degrees, counter-clockwise about the image
+            centre, after the flip (training; official fine-tuning ``(-5.4, 5.4)``, pre-training none).
         rot_lim: LiDAR rotation about z, ``U(lo, hi)`` radians.
         scale_lim: LiDAR uniform scale ``U(lo, hi)``.
         bev_flip_prob: LiDAR BEV flip of y (drawn independently of the image flips).
@@ -51,6 +53,7 @@ class DataConfig:
     test_resize: float = 0.48
     bot_pct_lim: tuple[float, float] = (0.0, 0.0)
     flip_prob: float = 0.5
+    rot_lim_deg: tuple[float, float] = (0.0, 0.0)
     rot_lim: tuple[float, float] = (-0.3925, 0.3925)
     scale_lim: tuple[float, float] = (0.95, 1.05)
     bev_flip_prob: float = 0.5
@@ -71,7 +74,8 @@ class DataConfig:
         h, w = self.image_size
         if h <= 0 or w <= 0 or h % IMAGE_STRIDE or w % IMAGE_STRIDE:
             raise ValueError(f"DataConfig.image_size {self.image_size} must be positive multiples of {IMAGE_STRIDE}")
-        for name in ("resize_lim", "rot_lim", "scale_lim", "bot_pct_lim"):
+        object.__setattr__(self, "rot_lim_deg", tuple(float(v) for v in self.rot_lim_deg))
+        for name in ("resize_lim", "rot_lim", "rot_lim_deg", "scale_lim", "bot_pct_lim"):
             lo, hi = getattr(self, name)
             if lo > hi:
                 raise ValueError(f"DataConfig.{name} = {(lo, hi)}: low > high")

@@ -4,9 +4,12 @@ Axis names: ``P`` points, ``M`` boxes, ``H, W`` network image size.
 
 Image (per camera, reference §1.2 step 5): resize the original ``W0 x H0`` image to
 ``(int(W0 r), int(H0 r))`` (bicubic), crop ``image_size`` keeping the bottom rows (``bot_pct``), at a
-random horizontal offset, flip with ``flip_prob``. The pixel transform uses ``sx = newW / W0`` and
-``sy = newH / H0`` (the sizes actually produced), so it is exact. Test setting: ``r = test_resize``,
-horizontal crop centred.
+random horizontal offset, flip with ``flip_prob``, then rotate by ``phi ~ U(rot_lim_deg)`` degrees
+counter-clockwise about the centre of the output image (official ImageAug3D order; black outside the
+source). The pixel transform uses ``sx = newW / W0`` and ``sy = newH / H0`` (the sizes actually
+produced), so it is exact; the rotation resamples through PIL's affine transform with the inverse of
+that same matrix, so pixels and matrix agree. Test setting: ``r = test_resize``, horizontal crop
+centred, no flip, no rotation.
 
 LiDAR (reference §1.2 steps 6-7): ``p' = S * Fy * Rz(theta) * p`` applied to points and boxes
 (centre, size, yaw and velocity).
@@ -29,21 +32,40 @@ from unim2ae.geometry.augmentation import image_aug_matrix, lidar_aug_matrix
 
 
 # ---- image -------------------------------------------------------------------------------------
+def image_rotation_matrix(degrees: float, size: tuple[int, int]) -> np.ndarray:
+    """``(4, 4)`` float64 pixel map of a counter-clockwise rotation (as seen on screen, ``v`` down) by
+    ``degrees`` about the centre ``(W/2, H/2)`` of a ``size = (W, H)`` image (``PIL.Image.rotate``'s
+    rotation; continuous coordinates, pixel ``i`` covers ``[i, i + 1)``).
+
+    ``u' = c·(u − W/2) + s·(v − H/2) + W/2``, ``v' = −s·(u − W/2) + c·(v − H/2) + H/2`` (official §5.1).
+    """
+    phi = np.deg2rad(degrees)
+    c, s = np.cos(phi), np.sin(phi)
+    centre = np.array([size[0] / 2.0, size[1] / 2.0])
+    a = np.array([[c, s], [-s, c]])
+    m = np.eye(4)
+    m[:2, :2] = a
+    m[:2, 3] = centre - a @ centre
+    return m
+
+
 @dataclass(frozen=True)
 class ImageAug:
-    """One camera's resize -> crop -> flip.
+    """One camera's resize -> crop -> flip -> rotate.
 
     Attributes:
         src_size: ``(W0, H0)`` original image size (the one the intrinsics refer to).
         resize_dims: ``(newW, newH)`` after the resize.
         crop: ``(x0, y0, x1, y1)`` in the resized image; ``(x1 - x0, y1 - y0)`` is the output ``(W, H)``.
         flip: horizontal flip of the cropped image.
+        rotation: degrees, counter-clockwise about the output image's centre, after the flip (0 = none).
     """
 
     src_size: tuple[int, int]
     resize_dims: tuple[int, int]
     crop: tuple[int, int, int, int]
     flip: bool
+    rotation: float = 0.0
 
     @property
     def scale_xy(self) -> tuple[float, float]:
@@ -55,8 +77,11 @@ class ImageAug:
         return self.crop[2] - self.crop[0], self.crop[3] - self.crop[1]
 
     def matrix(self) -> np.ndarray:
-        """``(4, 4)`` float64 pixel transform original -> augmented image."""
-        return image_aug_matrix(self.scale_xy, self.crop[:2], self.flip, self.out_size[0])
+        """``(4, 4)`` float64 pixel transform original -> augmented image (rotation after resize/crop/flip)."""
+        m = image_aug_matrix(self.scale_xy, self.crop[:2], self.flip, self.out_size[0])
+        if self.rotation == 0.0:
+            return m
+        return image_rotation_matrix(self.rotation, self.out_size) @ m
 
 
 def sample_image_aug(cfg: DataConfig, src_size: tuple[int, int], rng: np.random.Generator | None) -> ImageAug:
@@ -82,13 +107,27 @@ def sample_image_aug(cfg: DataConfig, src_size: tuple[int, int], rng: np.random.
             "DataConfig.resize_lim / test_resize do not fit this image size"
         )
     y0 = int((1.0 - bot) * new_h) - fh
+    rotation = 0.0
     if rng is None:
         x0 = int((new_w - fw) / 2)
         flip = False
     else:
         x0 = int(rng.uniform(0, new_w - fw))
         flip = bool(rng.random() < cfg.flip_prob)
-    return ImageAug((w0, h0), (new_w, new_h), (x0, y0, x0 + fw, y0 + fh), flip)
+        if cfg.rot_lim_deg != (0.0, 0.0):  # no draw otherwise: the other draws stay as without rotation
+            rotation = float(rng.uniform(*cfg.rot_lim_deg))
+    return ImageAug((w0, h0), (new_w, new_h), (x0, y0, x0 + fw, y0 + fh), flip, rotation)
+
+
+def rotate_image(img, degrees: float):
+    """Rotate an RGB ``PIL.Image`` as :func:`image_rotation_matrix` (same size, black outside, nearest
+    neighbour as the official ``Image.rotate``): PIL's affine transform with the inverse map."""
+    from PIL import Image
+
+    inv = np.linalg.inv(image_rotation_matrix(degrees, img.size))
+    coeffs = (inv[0, 0], inv[0, 1], inv[0, 3], inv[1, 0], inv[1, 1], inv[1, 3])
+    return img.transform(img.size, Image.Transform.AFFINE, tuple(float(c) for c in coeffs),
+                         resample=Image.Resampling.NEAREST, fillcolor=(0, 0, 0))
 
 
 def load_augmented_image(path: str | Path, aug: ImageAug, draft: bool = True):
@@ -122,11 +161,14 @@ def load_augmented_image(path: str | Path, aug: ImageAug, draft: bool = True):
     out = img.resize(aug.out_size, Image.Resampling.BICUBIC, box=src)
     if aug.flip:
         out = out.transpose(Image.Transpose.FLIP_LEFT_RIGHT)
+    if aug.rotation != 0.0:
+        out = rotate_image(out, aug.rotation)
     return out
 
 
 def reference_augmented_image(path: str | Path, aug: ImageAug):
-    """The official order, literally: full decode, resize whole image, crop, flip (for tests/benchmarks)."""
+    """The official order, literally: full decode, resize whole image, crop, flip, ``Image.rotate`` (for
+    tests/benchmarks)."""
     from PIL import Image
 
     img = open_image(path, aug.src_size)
@@ -134,6 +176,8 @@ def reference_augmented_image(path: str | Path, aug: ImageAug):
     img = img.convert("RGB").resize(aug.resize_dims, Image.Resampling.BICUBIC).crop(aug.crop)
     if aug.flip:
         img = img.transpose(Image.Transpose.FLIP_LEFT_RIGHT)
+    if aug.rotation != 0.0:
+        img = img.rotate(aug.rotation)
     return img
 
 

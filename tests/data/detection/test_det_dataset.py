@@ -79,7 +79,8 @@ def test_real_frame_augmented_sample_is_consistent(real_index, det_grid):
         ref = image_aug_to_homography(ia) @ cam.lidar2img @ np.c_[raw_c, np.ones(len(raw_c))].T
         out = l2i @ np.c_[mapped, np.ones(len(mapped))].T
         front = ref[2] > 1.0
-        np.testing.assert_allclose(out[:2, front] / out[2, front], ref[:2, front] / ref[2, front], atol=1e-3)
+        # rtol: fp32 matrices; with the ±5.4° image rotation, centres ~9000 px off-image differ by ~5e-7 relative
+        np.testing.assert_allclose(out[:2, front] / out[2, front], ref[:2, front] / ref[2, front], atol=1e-3, rtol=1e-6)
     assert s.images.shape == (6, 3, *cfg.base.image_size)
 
 

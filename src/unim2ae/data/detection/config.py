@@ -88,8 +88,8 @@ class DetectionDataConfig:
 
     @classmethod
     def fusion(cls) -> DetectionDataConfig:
-        """BEVFusion-SST / UniM2AE (w/MMIM): images on, no GT paste (``gt_paste_stop_epoch -1``)."""
-        return cls(load_images=True, gt_paste_stop_epoch=-1)
+        """BEVFusion-SST / UniM2AE (w/MMIM): images on (rotated ±5.4°), no GT paste (``gt_paste_stop_epoch -1``)."""
+        return cls(base=replace(official_base(), rot_lim_deg=(-5.4, 5.4)), load_images=True, gt_paste_stop_epoch=-1)
 
     @classmethod
     def tiny(cls) -> DetectionDataConfig:
