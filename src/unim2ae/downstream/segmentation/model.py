@@ -48,6 +48,11 @@ from unim2ae.models.lidar.encoder import LidarEncoder
 SEG_RANGE = (-51.2, -51.2, -10.0, 51.2, 51.2, 10.0)  # the official seg xbound / ybound and zbound (camera)
 
 
+def segmentation_camera_paper() -> CameraConfig:
+    """The detection Swin-T (dense, stages /8 /16 /32) with the segmentation configs' drop-path 0.3 (§7.1)."""
+    return dataclasses.replace(detection_camera_paper(), drop_path=0.3)
+
+
 def segmentation_lidar_paper() -> LidarConfig:
     """``fusion-sst.yaml``: dynamic pillars 0.2 x 0.2 x 8 m over +-51.2 m (512 x 512 x 1), the detection SST
     (8 blocks of d 128) with its window cap 250 / 256."""
@@ -97,7 +102,7 @@ class SegmentationConfig:
 
     modalities: Literal["camera", "both"] = "camera"
     fuser: Literal["conv", "mmim"] = "conv"
-    camera: CameraConfig = field(default_factory=detection_camera_paper)
+    camera: CameraConfig = field(default_factory=segmentation_camera_paper)
     camera_neck: int = 256
     vtransform: LSSConfig = field(default_factory=LSSConfig.segmentation_camera)
     resnet: ResNetDecoderConfig = field(default_factory=ResNetDecoderConfig.paper)
