@@ -133,23 +133,24 @@ def test_an_unknown_preset_is_refused_by_the_cli_and_on_resume(tmp_path, capsys)
 
 
 @pytest.mark.slow
-def test_pretrain_trains_under_cpu_bf16_and_fp16_autocast(demo_root, tmp_path):
-    """``--train.amp=bf16`` (and fp16 with a CPU GradScaler) trains on the CPU: the amp is recorded, every loss is
-    finite, and each step's loss tracks the fp32 run's (same data, same masks) within 2 %."""
+def test_pretrain_trains_under_cpu_bf16_autocast(demo_root, tmp_path):
+    """``--train.amp=bf16`` trains on the CPU: the amp is recorded, every loss is finite, and each step's loss tracks
+    the fp32 run's (same data, same masks) within 2 %. (fp16 with a CPU GradScaler is covered at the model level in
+    tests/models/test_unim2ae_autocast.py, so the suite runs one CLI pass less.)"""
     def run(amp):
         out = tmp_path / amp
-        assert main(["pretrain", "--data", str(demo_root), "--preset", "tiny", "--out", str(out), "--steps", "4",
+        assert main(["pretrain", "--data", str(demo_root), "--preset", "tiny", "--out", str(out), "--steps", "3",
                      "--batch-size", "1", f"--train.amp={amp}", "--train.lr=2e-3", "--train.warmup_steps=0",
-                     "--train.ckpt_interval=4", "--train.progress=false"]) == 0
+                     "--train.ckpt_interval=3", "--train.progress=false"]) == 0
         start = next(r for r in read_metrics(out) if r.get("event") == "start")
         return start, _losses(out)
 
     start32, fp32 = run("auto")  # auto = fp32 on the CPU (`--train.amp=off` parses as YAML false: refused)
     assert start32["amp"] == "fp32"
-    for amp in ("bf16", "fp16"):
+    for amp in ("bf16",):
         start, losses = run(amp)
         assert start["amp"] == amp and start["device"] == "cpu"
-        assert sorted(losses) == [1, 2, 3, 4] and all(math.isfinite(v) for v in losses.values())
+        assert sorted(losses) == [1, 2, 3] and all(math.isfinite(v) for v in losses.values())
         for step, value in losses.items():
             assert value == pytest.approx(fp32[step], rel=2e-2), (amp, step)
-        assert min(losses[3], losses[4]) < losses[1], (amp, losses)  # it learns
+        assert losses[3] < losses[1], (amp, losses)  # it learns

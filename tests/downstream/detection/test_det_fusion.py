@@ -16,6 +16,7 @@ from unim2ae.downstream.detection.inference import predict, write_predictions
 from unim2ae.downstream.detection.model import Detector, DetectorConfig, with_camera
 
 SOURCE_WIDTH = 320  # the tests' synthetic images (tests/downstream/conftest.py)
+STEPS = {"conv": 100, "mmim": 60}  # overfitting steps (MMIM steps cost ~2x)
 
 
 def _small(fuser: str) -> tuple[DetectorConfig, DetectionDataConfig]:
@@ -68,8 +69,8 @@ def test_paper_fusion_detectors_follow_the_official_structure():
 @pytest.mark.slow
 @pytest.mark.parametrize("fuser", ["conv", "mmim"])
 def test_tiny_fusion_detector_overfits_one_synthetic_scene(ft_synth_root, ft_synth_index, tmp_path, fuser):
-    """100 AdamW steps on the scene's two keyframes (test pipeline): devkit mAP 0 at initialisation, > 0.1 after
-    (conv: 0.30 measured; ~1-2 min on one core)."""
+    """AdamW steps (conv 100, mmim 60) on the scene's two keyframes (test pipeline): devkit mAP 0 at initialisation,
+    > 0.1 after (0.30 measured for both after 100 steps; ~1 min each on one core)."""
     torch.manual_seed(0)
     cfg, data = _small(fuser)
     keyframes = ft_synth_index.keyframes
@@ -84,7 +85,7 @@ def test_tiny_fusion_detector_overfits_one_synthetic_scene(ft_synth_root, ft_syn
 
     before = m_ap("init")
     opt = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=0.01)
-    for _ in range(100):
+    for _ in range(STEPS[fuser]):
         model.train()
         out = model(batch)
         opt.zero_grad()
