@@ -25,6 +25,7 @@ from unim2ae.models.camera.decoder import PixelDecoder
 from unim2ae.models.camera.losses import camera_reconstruction_loss
 from unim2ae.models.camera.masking import MaskTokenGrid, random_grid_mask
 from unim2ae.models.camera.swin import CameraEncoding, MaskedSwin
+from unim2ae.models.counts import parameter_counts
 from unim2ae.models.fusion.camera_volume import CameraToVolume
 from unim2ae.models.fusion.config import FusionConfig
 from unim2ae.models.fusion.lidar_volume import LidarToVolume
@@ -262,14 +263,8 @@ class UniM2AE(nn.Module):
 
     # ---- introspection -----------------------------------------------------------------------
     def parameter_counts(self) -> dict[str, int]:
-        """Parameters per component: each top-level module, the LiDAR encoder split into ``lidar.vfe`` and
-        ``lidar.encoder``."""
-        counts: dict[str, int] = {}
-        for name, p in self.named_parameters():
-            parts = name.split(".")
-            key = ".".join(parts[:2]) if parts[0] == "lidar" else parts[0]
-            counts[key] = counts.get(key, 0) + p.numel()
-        return counts
+        """Parameters per component (:func:`unim2ae.models.counts.parameter_counts`)."""
+        return parameter_counts(self)
 
 
 def replace_config(cfg: UniM2AEConfig, **changes) -> UniM2AEConfig:

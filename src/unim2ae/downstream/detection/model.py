@@ -36,6 +36,7 @@ from unim2ae.downstream.fuser import ConvFuser, DeblockFusion, VolumeDeblock
 from unim2ae.losses import weighted_sum
 from unim2ae.models.camera.config import CameraConfig
 from unim2ae.models.camera.swin import MaskedSwin
+from unim2ae.models.counts import parameter_counts
 from unim2ae.models.fusion.config import FusionConfig
 from unim2ae.models.fusion.mmim import MMIM
 from unim2ae.models.lidar.config import LidarConfig
@@ -276,9 +277,5 @@ class Detector(nn.Module):
                                   min_radius=c.min_radius, gaussian_overlap=c.gaussian_overlap)
 
     def parameter_counts(self) -> dict[str, int]:
-        counts: dict[str, int] = {}
-        for name, p in self.named_parameters():
-            parts = name.split(".")
-            key = ".".join(parts[:2]) if parts[0] == "lidar" else parts[0]
-            counts[key] = counts.get(key, 0) + p.numel()
-        return counts
+        """Parameters per component (:func:`unim2ae.models.counts.parameter_counts`)."""
+        return parameter_counts(self)

@@ -40,6 +40,7 @@ from unim2ae.geometry.voxel_grid import VoxelGrid
 from unim2ae.losses import weighted_sum
 from unim2ae.models.camera.config import CameraConfig
 from unim2ae.models.camera.swin import MaskedSwin
+from unim2ae.models.counts import parameter_counts
 from unim2ae.models.fusion.config import FusionConfig
 from unim2ae.models.fusion.mmim import MMIM
 from unim2ae.models.lidar.config import LidarConfig
@@ -291,10 +292,5 @@ class Segmenter(nn.Module):
         return scatter(tokens.feats, tokens.coords_bzyx, self.grid.grid_size, batch.batch_size)
 
     def parameter_counts(self) -> dict[str, int]:
-        """Parameters per top-level module (``lidar.vfe`` / ``lidar.encoder`` split)."""
-        counts: dict[str, int] = {}
-        for name, p in self.named_parameters():
-            parts = name.split(".")
-            key = ".".join(parts[:2]) if parts[0] == "lidar" else parts[0]
-            counts[key] = counts.get(key, 0) + p.numel()
-        return counts
+        """Parameters per component (:func:`unim2ae.models.counts.parameter_counts`)."""
+        return parameter_counts(self)
