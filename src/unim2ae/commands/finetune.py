@@ -13,7 +13,7 @@ bar); ``RUN/init.json`` records which pre-trained tensors were loaded, which are
 
 from __future__ import annotations
 
-from unim2ae.commands.pretrain import _is_main, normalize_overrides
+from unim2ae.commands.pretrain import _is_main, normalize_overrides, resume_config
 
 HELP = "fine-tune for 3-D detection or BEV map segmentation, from pre-training or from scratch"
 ACCEPTS_OVERRIDES = True
@@ -58,32 +58,18 @@ def add_arguments(parser) -> None:
 
 def prepare(args):
     """Resolve the run config and directory; returns ``(cfg, run_dir, resume, index)``."""
-    import dataclasses
     from pathlib import Path
 
-    from unim2ae.config import ConfigError, apply_overrides
+    from unim2ae.config import ConfigError
     from unim2ae.downstream import run_config as frc
     from unim2ae.train import run_config as rc
     from unim2ae.train.checkpoint import latest_checkpoint
-    from unim2ae.train.config import with_length
 
     overrides = normalize_overrides(getattr(args, "overrides", []) or [])
     if args.resume:
-        run_dir = Path(args.resume)
-        if args.out and Path(args.out).resolve() != run_dir.resolve():
-            raise ConfigError("--resume RUN_DIR continues RUN_DIR; do not give another --out")
-        for name in ("preset", "version", "split", "batch_size", "init", "label_fraction", "gt_database",
-                     "modalities", "fuser"):
-            if getattr(args, name) is not None:
-                flag = "--" + name.replace("_", "-")
-                raise ConfigError(f"{flag} cannot change on --resume (it is in {run_dir}/config.yaml)")
-        cfg = frc.load_any(run_dir / "config.yaml")
-        if args.data:
-            cfg = dataclasses.replace(cfg, source=dataclasses.replace(cfg.source, root=str(args.data)))
-        cfg = dataclasses.replace(cfg, train=with_length(cfg.train, epochs=args.epochs, steps=args.steps))
-        cfg = apply_overrides(cfg, overrides)
-        if latest_checkpoint(run_dir / "checkpoints") is None:
-            raise ConfigError(f"{run_dir}: nothing to resume (no checkpoint under {run_dir / 'checkpoints'})")
+        frozen = ("preset", "version", "split", "batch_size", "init", "label_fraction", "gt_database", "modalities",
+                  "fuser")
+        cfg, run_dir = resume_config(args, frc.load_any, frozen, overrides)
         return cfg, run_dir, True, None
     if args.task is None:
         raise ConfigError("give --task detection")

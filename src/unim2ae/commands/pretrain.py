@@ -53,36 +53,48 @@ def normalize_overrides(extra: list[str]) -> list[str]:
     return out
 
 
+def resume_config(args, load, frozen: tuple[str, ...], overrides: list[str]):
+    """``--resume RUN_DIR``: the run's own config (``load(RUN_DIR/config.yaml)``), a moved ``--data``, a new length
+    and the overrides; the ``frozen`` options cannot change. Returns ``(cfg, run_dir)``."""
+    import dataclasses
+    from pathlib import Path
+
+    from unim2ae.config import ConfigError, apply_overrides
+    from unim2ae.train.checkpoint import latest_checkpoint
+    from unim2ae.train.config import with_length
+
+    run_dir = Path(args.resume)
+    if args.out and Path(args.out).resolve() != run_dir.resolve():
+        raise ConfigError("--resume RUN_DIR continues RUN_DIR; do not give another --out")
+    for name in frozen:
+        if getattr(args, name) is not None:
+            flag = "--" + name.replace("_", "-")
+            raise ConfigError(f"{flag} cannot change on --resume (it is in {run_dir}/config.yaml)")
+    cfg = load(run_dir / "config.yaml")
+    if args.data:  # the dataset moved
+        cfg = dataclasses.replace(cfg, source=dataclasses.replace(cfg.source, root=str(args.data)))
+    cfg = dataclasses.replace(cfg, train=with_length(cfg.train, epochs=args.epochs, steps=args.steps))
+    cfg = apply_overrides(cfg, overrides)
+    if latest_checkpoint(run_dir / "checkpoints") is None:
+        raise ConfigError(f"{run_dir}: nothing to resume (no checkpoint under {run_dir / 'checkpoints'})")
+    return cfg, run_dir
+
+
 def _is_main() -> bool:
     return int(os.environ.get("RANK", "0")) == 0
 
 
 def prepare(args):
     """Resolve the run config and the run directory; returns ``(cfg, run_dir, resume, index)``."""
-    import dataclasses
     from pathlib import Path
 
-    from unim2ae.config import ConfigError, apply_overrides
+    from unim2ae.config import ConfigError
     from unim2ae.train import run_config as rc
     from unim2ae.train.checkpoint import latest_checkpoint
-    from unim2ae.train.config import with_length
 
     overrides = normalize_overrides(getattr(args, "overrides", []) or [])
     if args.resume:
-        run_dir = Path(args.resume)
-        if args.out and Path(args.out).resolve() != run_dir.resolve():
-            raise ConfigError("--resume RUN_DIR continues RUN_DIR; do not give another --out")
-        for name in ("preset", "version", "split", "batch_size"):
-            if getattr(args, name) is not None:
-                flag = "--" + name.replace("_", "-")
-                raise ConfigError(f"{flag} cannot change on --resume (it is in {run_dir}/config.yaml)")
-        cfg = rc.load(run_dir / "config.yaml")
-        if args.data:  # the dataset moved
-            cfg = dataclasses.replace(cfg, source=dataclasses.replace(cfg.source, root=str(args.data)))
-        cfg = dataclasses.replace(cfg, train=with_length(cfg.train, epochs=args.epochs, steps=args.steps))
-        cfg = apply_overrides(cfg, overrides)
-        if latest_checkpoint(run_dir / "checkpoints") is None:
-            raise ConfigError(f"{run_dir}: nothing to resume (no checkpoint under {run_dir / 'checkpoints'})")
+        cfg, run_dir = resume_config(args, rc.load, ("preset", "version", "split", "batch_size"), overrides)
         return cfg, run_dir, True, None
     if not args.data or not args.out:
         raise ConfigError("give --data DATAROOT and --out RUN_DIR (or --resume RUN_DIR)")
