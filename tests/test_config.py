@@ -163,3 +163,14 @@ def test_shared_constants_come_from_one_definition():
     src = rc.DataSource()
     assert rc.resolve("tiny", src, source_width=REFERENCE_IMAGE_WIDTH).data == tiny
     assert rc.resolve("tiny", src, source_width=REFERENCE_IMAGE_WIDTH // 2).data == half
+
+
+def test_literal_overrides_spelled_like_yaml_booleans():
+    """``--train.amp=off`` must mean the literal "off", not YAML's False."""
+    from unim2ae.config import ConfigError, apply_overrides
+    from unim2ae.train.run_config import run_preset
+
+    cfg = apply_overrides(run_preset("tiny"), ["train.amp=off", "train.deterministic=on"])
+    assert cfg.train.amp == "off" and cfg.train.deterministic == "on"
+    with pytest.raises(ConfigError, match="not one of"):
+        apply_overrides(run_preset("tiny"), ["train.amp=yes"])

@@ -89,6 +89,11 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
                 errors.append(str(e))
         raise ConfigError(f"{where}: {value!r} fits none of {tp}")
     if typing.get_origin(tp) is typing.Literal:
+        if isinstance(value, bool):  # YAML 1.1 reads off/on/no/yes as booleans: take the literal spelled so
+            spellings = ("on", "yes", "true") if value else ("off", "no", "false")
+            named = [a for a in args if isinstance(a, str) and a.lower() in spellings]
+            if len(named) == 1:
+                return named[0]
         if value not in args:
             raise ConfigError(f"{where}: {value!r} is not one of {args}")
         return value
