@@ -95,12 +95,12 @@ def prepare(args):
     source = rc.DataSource(root=str(args.data), version=args.version or "v1.0-mini", split=args.split or "")
     index = rc.open_index(source)
     if segmentation:
-        if args.gt_database or args.label_fraction is not None:
-            raise ConfigError("--gt-database and --label-fraction are detection options")
+        if args.gt_database:
+            raise ConfigError("--gt-database is a detection option (segmentation never pastes objects)")
         cfg = frc.resolve_segmentation(args.preset or "paper", source, modalities=modalities,
                                        fuser=args.fuser or "conv", init=init, source_width=rc.source_width(index),
-                                       epochs=args.epochs, steps=args.steps, batch_size=args.batch_size,
-                                       overrides=overrides)
+                                       label_fraction=args.label_fraction, epochs=args.epochs, steps=args.steps,
+                                       batch_size=args.batch_size, overrides=overrides)
         return cfg, run_dir, False, index
     cfg = frc.resolve(args.preset or "paper", source, modalities=modalities, fuser=args.fuser or "conv",
                       init=init, gt_database=args.gt_database or "",

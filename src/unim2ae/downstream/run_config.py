@@ -245,10 +245,13 @@ def segmentation_run_preset(name: str, modalities: str = "camera", fuser: str = 
 
 
 def resolve_segmentation(preset: str, source: DataSource, *, modalities: str = "camera", fuser: str = "conv",
-                         init: tuple[str, ...] = (), source_width: int | None = None, epochs: int | None = None,
+                         init: tuple[str, ...] = (), source_width: int | None = None,
+                         label_fraction: float | None = None, epochs: int | None = None,
                          steps: int | None = None, batch_size: int | None = None,
                          overrides: list[str] = ()) -> SegmentationRunConfig:
     cfg = dataclasses.replace(segmentation_run_preset(preset, modalities, fuser), source=source, init=tuple(init))
+    if label_fraction is not None:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, label_fraction=label_fraction))
     if source_width is not None and source_width != REFERENCE_IMAGE_WIDTH:
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, base=cfg.data.base.for_source_width(
             source_width)))

@@ -11,7 +11,8 @@ import torch
 
 from unim2ae.data.batch import Sample
 from unim2ae.data.detection.config import DetectionDataConfig
-from unim2ae.data.detection.dataset import DetectionDataset
+from unim2ae.data.detection.dataset import DetectionDataset, select_rows, timestamps_of
+from unim2ae.data.detection.fraction import label_fraction_rows
 from unim2ae.data.segmentation.ground_truth import MapGroundTruth
 from unim2ae.geometry.voxel_grid import VoxelGrid
 
@@ -21,7 +22,8 @@ class SegmentationDataset(torch.utils.data.Dataset):
 
     Args:
         keyframes, cfg, grid, train, seed: as :class:`~unim2ae.data.detection.dataset.DetectionDataset` (the GT paste
-            is switched off: the official segmentation configs never paste).
+            is switched off: the official segmentation configs never paste; ``cfg.label_fraction`` keeps the same
+            keyframes as for detection).
         ground_truth: the rasters of the dataroot (its cache is shared by every item of this process).
     """
 
@@ -53,3 +55,6 @@ class _SegmentationSamples(DetectionDataset):
     def __init__(self, keyframes, cfg, grid, train, seed):
         super().__init__(keyframes, cfg, grid, train=False, seed=seed)
         self.train = train  # augmentation on in training; the annotation check of the base class is skipped
+        if train and cfg.label_fraction < 1.0:  # the detection rule: by timestamp, kept by index modulo 5
+            self.keyframes = select_rows(self.keyframes,
+                                         label_fraction_rows(timestamps_of(self.keyframes), cfg.label_fraction))
