@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from dataclasses import dataclass, replace
 
@@ -114,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
                      num_workers=a.workers)
     model = build_toy_model(mask_ratio=a.mask_ratio, dropout=a.dropout)
     result = pretrain(model, ToyDataset(), cfg, a.out, config_yaml="toy: true\n", resume=a.resume)
-    if a.history:
+    if a.history and int(os.environ.get("RANK", "0")) == 0:  # one writer: two ranks racing on one file corrupt it
         with open(a.history, "w") as f:
             json.dump(result.history, f)
     return 0
