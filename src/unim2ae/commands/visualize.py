@@ -120,6 +120,14 @@ def draw_sample(model, cfg, sample, out_dir, name: str, generator) -> list:
     return written
 
 
+def source_of(args, source):
+    """The checkpoint's data source with ``--data`` / ``--version`` / ``--split`` applied where given."""
+    import dataclasses
+
+    return dataclasses.replace(source, root=args.data or source.root, version=args.version or source.version,
+                               split=source.split if args.split is None else args.split)
+
+
 def draw_detections(model, cfg, sample, out_dir, name: str, score_threshold: float) -> list:
     """Detect on one sample and write its BEV and camera pictures; returns the written paths."""
     from pathlib import Path
@@ -159,9 +167,7 @@ def run_detection(args, ck) -> int:
 
     try:
         cfg = frc.loads(ck.config_yaml, f"{ck.path}/config.yaml")
-        src = cfg.source
-        src = dataclasses.replace(src, root=args.data or src.root, version=args.version or src.version,
-                                  split=src.split if args.split is None else args.split)
+        src = source_of(args, cfg.source)
         # the camera pictures need the images even when the detector reads none
         cfg = dataclasses.replace(cfg, source=src, data=dataclasses.replace(cfg.data, load_images=True))
         dataset = frc.build_dataset(cfg, train=False)
@@ -190,9 +196,7 @@ def run_segmentation(args, ck) -> int:
 
     try:
         cfg = frc.loads_any(ck.config_yaml, f"{ck.path}/config.yaml")
-        src = cfg.source
-        src = dataclasses.replace(src, root=args.data or src.root, version=args.version or src.version,
-                                  split=src.split if args.split is None else args.split)
+        src = source_of(args, cfg.source)
         cfg = dataclasses.replace(cfg, source=src)
         dataset = frc.build_segmentation_dataset(cfg, train=False)
         model = frc.build_segmenter(cfg)
@@ -245,9 +249,7 @@ def run(args) -> int:
         if isinstance(meta, dict) and meta.get("task") == "segmentation":
             return run_segmentation(args, ck)
         cfg = rc.loads(ck.config_yaml, f"{ck.path}/config.yaml")
-        src = cfg.source
-        src = dataclasses.replace(src, root=args.data or src.root, version=args.version or src.version,
-                                  split=src.split if args.split is None else args.split)
+        src = source_of(args, cfg.source)
         cfg = dataclasses.replace(cfg, source=src)
         dataset = rc.build_dataset(cfg, train=False)
         model = rc.build_model(cfg)

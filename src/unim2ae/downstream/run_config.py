@@ -27,7 +27,7 @@ from unim2ae.data.detection.config import DetectionDataConfig
 from unim2ae.downstream.detection.model import DetectorConfig, with_camera
 from unim2ae.downstream.segmentation.model import SegmentationConfig
 from unim2ae.train.config import TrainConfig, with_length
-from unim2ae.train.run_config import DataSource
+from unim2ae.train.run_config import DataSource, read_config_text
 
 
 def finetune_train_paper() -> TrainConfig:
@@ -125,15 +125,21 @@ def resolve(
 ) -> FinetuneRunConfig:
     cfg = dataclasses.replace(run_preset(preset, modalities, fuser), source=source, init=tuple(init),
                               gt_database=gt_database)
-    if source_width is not None and source_width != REFERENCE_IMAGE_WIDTH:  # presets assume 1600-px images
-        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, base=cfg.data.base.for_source_width(
-            source_width)))
+    return _adapt(cfg, source_width, label_fraction, epochs, steps, batch_size, overrides)
+
+
+def _adapt(cfg, source_width, label_fraction, epochs, steps, batch_size, overrides):
+    """The resolution steps both tasks share: the image pipeline adapted to the dataroot's width (the presets
+    assume 1600-px images), the label fraction, the run length, the batch size, then the dotted overrides."""
+    data = cfg.data
+    if source_width is not None and source_width != REFERENCE_IMAGE_WIDTH:
+        data = dataclasses.replace(data, base=data.base.for_source_width(source_width))
     if label_fraction is not None:
-        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, label_fraction=label_fraction))
+        data = dataclasses.replace(data, label_fraction=label_fraction)
     train = with_length(cfg.train, epochs=epochs, steps=steps)
     if batch_size is not None:
         train = dataclasses.replace(train, batch_size=batch_size)
-    return apply_overrides(dataclasses.replace(cfg, train=train), list(overrides))
+    return apply_overrides(dataclasses.replace(cfg, data=data, train=train), list(overrides))
 
 
 def dumps(cfg: FinetuneRunConfig) -> str:
@@ -153,12 +159,7 @@ def loads(text: str, where: str = "config") -> FinetuneRunConfig:
 
 
 def load(path: str | Path) -> FinetuneRunConfig:
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read the run config ({e})") from e
-    return loads(text, str(path))
+    return loads(read_config_text(path), str(path))
 
 
 def build_model(cfg: FinetuneRunConfig):
@@ -250,25 +251,12 @@ def resolve_segmentation(preset: str, source: DataSource, *, modalities: str = "
                          steps: int | None = None, batch_size: int | None = None,
                          overrides: list[str] = ()) -> SegmentationRunConfig:
     cfg = dataclasses.replace(segmentation_run_preset(preset, modalities, fuser), source=source, init=tuple(init))
-    if label_fraction is not None:
-        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, label_fraction=label_fraction))
-    if source_width is not None and source_width != REFERENCE_IMAGE_WIDTH:
-        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, base=cfg.data.base.for_source_width(
-            source_width)))
-    train = with_length(cfg.train, epochs=epochs, steps=steps)
-    if batch_size is not None:
-        train = dataclasses.replace(train, batch_size=batch_size)
-    return apply_overrides(dataclasses.replace(cfg, train=train), list(overrides))
+    return _adapt(cfg, source_width, label_fraction, epochs, steps, batch_size, overrides)
 
 
 def load_any(path: str | Path):
     """A fine-tuning config of either task (``task`` decides)."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read the run config ({e})") from e
-    return loads_any(text, str(path))
+    return loads_any(read_config_text(path), str(path))
 
 
 def loads_any(text: str, where: str = "config"):

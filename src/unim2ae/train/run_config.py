@@ -102,13 +102,17 @@ def loads(text: str, where: str = "config") -> RunConfig:
         raise ConfigError(f"{where}: {e}") from e
 
 
-def load(path: str | Path) -> RunConfig:
+def read_config_text(path: str | Path) -> str:
+    """The text of a run's ``config.yaml``; an unreadable file is a ConfigError naming it."""
     path = Path(path)
     try:
-        text = path.read_text()
+        return path.read_text()
     except OSError as e:
         raise ConfigError(f"{path}: cannot read the run config ({e})") from e
-    return loads(text, str(path))
+
+
+def load(path: str | Path) -> RunConfig:
+    return loads(read_config_text(path), str(path))
 
 
 def build_model(cfg: RunConfig):
