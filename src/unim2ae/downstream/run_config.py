@@ -205,11 +205,16 @@ def build_dataset(cfg: FinetuneRunConfig, train: bool = True, index=None, split:
 
 
 # ---- BEV map segmentation --------------------------------------------------------------------------------------
+# the official seg configs' paramwise_cfg.custom_keys with decay_mult 0 (substring match on the parameter name)
+SEGMENTATION_NO_DECAY_KEYS: tuple[str, ...] = ("absolute_pos_embed", "relative_position_bias_table")
+
+
 def segmentation_train_paper(modalities: str, fuser: str) -> TrainConfig:
-    """§8.1 seg columns: AdamW 1e-4, wd 0.01, cyclic lr and beta1; camera 20 epochs x 8, fusion-SST 20 x 4,
-    MMIM 24 x 4 (per GPU)."""
+    """§8.1 seg columns: AdamW 1e-4, wd 0.01 except the Swin's position tables (``paramwise_cfg``), cyclic lr and
+    beta1; camera 20 epochs x 8, fusion-SST 20 x 4, MMIM 24 x 4 (per GPU)."""
     epochs, batch = (20, 8) if modalities == "camera" else ((20, 4) if fuser == "conv" else (24, 4))
-    return dataclasses.replace(finetune_train_paper(), epochs=epochs, batch_size=batch)
+    return dataclasses.replace(finetune_train_paper(), epochs=epochs, batch_size=batch,
+                               no_decay_keys=SEGMENTATION_NO_DECAY_KEYS)
 
 
 @dataclass(frozen=True)
@@ -241,8 +246,9 @@ def segmentation_run_preset(name: str, modalities: str = "camera", fuser: str = 
         return SegmentationRunConfig(model=SegmentationConfig.paper(modalities, fuser),
                                      train=segmentation_train_paper(modalities, fuser))
     data = dataclasses.replace(DetectionDataConfig.tiny(), load_images=True, gt_paste_stop_epoch=-1)
+    train = dataclasses.replace(finetune_train_tiny(), no_decay_keys=SEGMENTATION_NO_DECAY_KEYS)
     return SegmentationRunConfig(preset=name, model=SegmentationConfig.tiny(modalities, fuser), data=data,
-                                 train=finetune_train_tiny())
+                                 train=train)
 
 
 def resolve_segmentation(preset: str, source: DataSource, *, modalities: str = "camera", fuser: str = "conv",

@@ -31,6 +31,9 @@ class TrainConfig:
         accum_steps: micro-batches accumulated per optimizer step.
         lr, weight_decay, betas, eps: AdamW.
         exempt_norm_bias_embed: no weight decay for biases, norms, embeddings, tokens (official: off).
+        no_decay_keys: no weight decay for every parameter whose full name contains one of these substrings
+            (mmcv ``paramwise_cfg.custom_keys`` with ``decay_mult 0``; official segmentation:
+            ``absolute_pos_embed``, ``relative_position_bias_table``).
         warmup_steps, warmup_ratio, min_lr_ratio: the warm-up and end of the ``cosine`` and
             ``cosine_epoch`` policies (:func:`unim2ae.train.schedule.lr_at`, ``cosine_epoch_lr_at``;
             official fine-tuning ``cosine_epoch``: 500, 1/3, 1e-3); ``cyclic`` has no warm-up.
@@ -72,6 +75,7 @@ class TrainConfig:
     betas: tuple[float, float] = (0.95, 0.99)
     eps: float = 1e-8
     exempt_norm_bias_embed: bool = False
+    no_decay_keys: tuple[str, ...] = ()
     warmup_steps: int = 1000
     warmup_ratio: float = 0.1
     min_lr_ratio: float = 1e-7

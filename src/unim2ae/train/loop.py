@@ -129,7 +129,7 @@ class _Trainer:
             model = nn.SyncBatchNorm.convert_sync_batchnorm(model)  # same parameter names
         self.model = model.to(self.device)
         self.optimizer = build_adamw(self.model, cfg.lr, cfg.weight_decay, cfg.betas, cfg.eps,
-                                     cfg.exempt_norm_bias_embed)
+                                     cfg.exempt_norm_bias_embed, cfg.no_decay_keys)
         self.amp = resolve_amp(cfg.amp, self.device)
         self.scaler = torch.amp.GradScaler(self.device.type, init_scale=cfg.loss_scale_init,
                                            enabled=self.amp.scaler)
