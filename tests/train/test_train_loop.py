@@ -70,7 +70,7 @@ def test_accumulation_equals_a_bigger_batch(tmp_path):
 
 def test_nan_guard_skips_and_logs(tmp_path):
     model = _model(nan_calls=(2, 4))
-    result, model = _run(tmp_path, "nan", model=model, steps=6)
+    result, model = _run(tmp_path, "nan", model=model, steps=6, max_skipped_fraction=0.5)
     skipped = [r["step"] for r in result.history if r["skipped"]]
     assert skipped == [2, 4]
     assert all(math.isfinite(r["loss"]) for r in result.history if not r["skipped"])
@@ -81,7 +81,7 @@ def test_nan_guard_skips_and_logs(tmp_path):
 
 def test_nan_guard_skipped_step_leaves_weights_untouched(tmp_path):
     _, m1 = _run(tmp_path, "a", model=_model(), steps=1)
-    _, m2 = _run(tmp_path, "b", model=_model(nan_calls=(2,)), steps=2)
+    _, m2 = _run(tmp_path, "b", model=_model(nan_calls=(2,)), steps=2, max_skipped_fraction=1.0)
     for a, b in zip(m1.state_dict().values(), m2.state_dict().values()):
         assert torch.equal(a, b)
 
@@ -95,6 +95,15 @@ def test_nan_guard_aborts_after_several_in_a_row(tmp_path):
     # the last checkpoint is the last good step's, not a NaN one
     ck = load_checkpoint(tmp_path / "abort")
     assert ck.step == 3 and all(torch.isfinite(v).all() for v in ck.weights.values())
+
+
+def test_a_run_with_no_finite_step_or_too_many_skipped_fails(tmp_path):
+    """Shorter than max_bad_steps, so only the end-of-run rule can catch it (it used to end with rc 0)."""
+    with pytest.raises(NonFiniteLossError, match="no step had a finite loss"):
+        _run(tmp_path, "all", model=_model(nan_calls=(1, 2)), steps=2)
+    with pytest.raises(NonFiniteLossError, match="2 of 6 steps were skipped"):
+        _run(tmp_path, "many", model=_model(nan_calls=(2, 4)), steps=6, max_skipped_fraction=0.2)
+    _run(tmp_path, "few", model=_model(nan_calls=(2,)), steps=6, max_skipped_fraction=0.2)  # 1/6 < 0.2: fine
 
 
 def test_loss_goes_down_and_checkpoints_are_pruned(tmp_path):

@@ -50,6 +50,9 @@ class TrainConfig:
         amp: ``auto`` = bf16 on GPUs that support it, else fp16 with a GradScaler; fp32 on CPU.
         loss_scale_init: initial GradScaler scale for fp16 (official: a static 32).
         max_bad_steps: abort after this many non-finite steps in a row (each one is skipped).
+        max_skipped_fraction: a run that ends (or stops at ``stop_at``) having skipped more than this
+            fraction of its steps as non-finite, or with no finite step at all, fails with
+            ``NonFiniteLossError`` (exit code 5) instead of succeeding; 1.0 keeps only the second rule.
         ckpt_interval: optimizer steps between checkpoints (one is always written at the end).
         keep_last: checkpoints kept on disk (older ones are deleted).
         log_interval: optimizer steps between JSONL/TensorBoard records.
@@ -58,9 +61,15 @@ class TrainConfig:
         seed: seeds the model RNG (per rank), the data order and the per-sample augmentation.
         device: ``auto`` (CUDA when available), ``cpu``, ``cuda``.
         find_unused_parameters: passed to DDP.
+        dist_timeout_s: ``init_process_group(timeout=...)``: a collective that waits longer than this
+            for another process (dead, hung) fails, and the run exits with a clear message.
         deterministic: ``torch.use_deterministic_algorithms`` (warn-only) — ``auto``: on for CPU runs
             (e.g. advanced-indexing backward sums in a thread-dependent order otherwise), off on GPUs
-            where it costs speed.
+            where it costs speed; ``on`` (also spelled ``true``) everywhere, with cuDNN's deterministic
+            kernels, no cuDNN autotuning and a fixed cuBLAS workspace (docs/training.md, "Exact resume
+            on GPUs").
+        compile: wrap the model in ``torch.compile`` (off by default); when no compiler works here the
+            run warns once and continues eagerly.
         sync_batchnorm: under DDP on GPUs, BatchNorm layers become SyncBatchNorm (the official VFE uses
             naiveSyncBN1d); torch has no CPU SyncBatchNorm, so gloo runs keep per-process statistics.
         progress: show a progress bar (rank 0 only).
@@ -88,6 +97,7 @@ class TrainConfig:
     amp: AmpMode = "auto"
     loss_scale_init: float = 32.0
     max_bad_steps: int = 5
+    max_skipped_fraction: float = 0.2
     ckpt_interval: int = 1000
     keep_last: int = 5
     log_interval: int = 50
@@ -99,9 +109,11 @@ class TrainConfig:
     seed: int = 0
     device: Literal["auto", "cpu", "cuda"] = "auto"
     find_unused_parameters: bool = False
+    dist_timeout_s: float = 1800.0
     sync_batchnorm: bool = True
     deterministic: Literal["auto", "on", "off"] = "auto"
     progress: bool = True
+    compile: bool = False
 
     def __post_init__(self) -> None:
         positive = ("epochs", "batch_size", "accum_steps", "ckpt_interval", "keep_last", "log_interval",
@@ -112,6 +124,10 @@ class TrainConfig:
         for name in ("steps", "warmup_steps", "num_workers", "clip_grad_norm", "weight_decay"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"train.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.max_skipped_fraction <= 1.0:
+            raise ConfigError(f"train.max_skipped_fraction must lie in [0, 1], got {self.max_skipped_fraction}")
+        if not self.dist_timeout_s > 0:
+            raise ConfigError(f"train.dist_timeout_s must be > 0, got {self.dist_timeout_s}")
         if not self.lr > 0:
             raise ConfigError(f"train.lr must be > 0, got {self.lr}")
         if not (0.0 <= self.warmup_ratio <= 1.0 and 0.0 <= self.min_lr_ratio <= 1.0):
@@ -152,9 +168,16 @@ def train_preset(name: str) -> TrainConfig:
 
 
 def with_length(cfg: TrainConfig, *, epochs: int | None = None, steps: int | None = None) -> TrainConfig:
-    """Return ``cfg`` with the run length set by epochs or by steps (not both)."""
+    """Return ``cfg`` with the run length set by epochs or by steps (not both); each must be >= 1.
+
+    (``TrainConfig.steps == 0`` means "derive from epochs" inside a config; on the command line a zero
+    or negative length is an error, never a silent "the preset's length".)
+    """
     if epochs is not None and steps is not None:
         raise ConfigError("give --epochs or --steps, not both")
+    for flag, value in (("--epochs", epochs), ("--steps", steps)):
+        if value is not None and value < 1:
+            raise ConfigError(f"{flag} must be >= 1, got {value} (leave it out for the preset's length)")
     if epochs is not None:
         return dataclasses.replace(cfg, epochs=epochs, steps=0)
     if steps is not None:

@@ -4,6 +4,10 @@
 ``MASTER_ADDR`` and ``MASTER_PORT``; :func:`init_distributed` reads them and starts the process group
 (NCCL on GPU, gloo on CPU). Without them everything runs in one process.
 
+A process that dies (or hangs) makes the others' next collective fail — at once when its sockets
+close, at the latest after ``TrainConfig.dist_timeout_s`` (passed to ``init_process_group``) — and
+that failure is raised as :class:`PeerLostError` (exit code 7), never a hang.
+
 Reproducibility rests on two rules:
 
 - the data order is a pure function of ``(seed, epoch)`` (:class:`ResumableSampler`), and each
@@ -15,6 +19,8 @@ Reproducibility rests on two rules:
 
 from __future__ import annotations
 
+import contextlib
+import datetime
 import os
 import random
 from collections.abc import Iterator
@@ -24,6 +30,12 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch.utils.data import Dataset, Sampler
+
+from unim2ae.config import ConfigError
+
+
+class PeerLostError(RuntimeError):
+    """A collective failed or timed out: another process of the run died or stopped answering."""
 
 
 @dataclass(frozen=True)
@@ -56,8 +68,10 @@ def resolve_device(name: str, local_rank: int = 0) -> torch.device:
     return torch.device("cpu")
 
 
-def init_distributed(device: str = "auto") -> DistInfo:
-    """Read the torchrun environment; start the process group when ``WORLD_SIZE > 1``."""
+def init_distributed(device: str = "auto", timeout_s: float = 1800.0) -> DistInfo:
+    """Read the torchrun environment; start the process group when ``WORLD_SIZE > 1``.
+
+    ``timeout_s`` bounds every collective (``init_process_group(timeout=...)``)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     dev = resolve_device(device, local_rank)
@@ -69,7 +83,9 @@ def init_distributed(device: str = "auto") -> DistInfo:
     if not dist.is_initialized():
         backend = "nccl" if dev.type == "cuda" else "gloo"
         kwargs = {"device_id": dev} if dev.type == "cuda" else {}
-        dist.init_process_group(backend=backend, init_method="env://", **kwargs)
+        with _collective("starting the process group"):
+            dist.init_process_group(backend=backend, init_method="env://",
+                                    timeout=datetime.timedelta(seconds=timeout_s), **kwargs)
         started = True
     return DistInfo(rank=dist.get_rank(), world_size=dist.get_world_size(), local_rank=local_rank,
                     device=dev, initialized=started)
@@ -81,16 +97,32 @@ def shutdown_distributed(info: DistInfo) -> None:
         dist.destroy_process_group()
 
 
+@contextlib.contextmanager
+def _collective(what: str):
+    """Turn the backend's error for a lost or silent peer (gloo: connection closed, timeout) into
+    :class:`PeerLostError`."""
+    try:
+        yield
+    except (RuntimeError, ConnectionError, TimeoutError) as e:
+        rank = os.environ.get("RANK", "?")
+        first = str(e).strip().splitlines()[0][:300] if str(e).strip() else type(e).__name__
+        raise PeerLostError(
+            f"rank {rank}: {what} failed, another process of the run died or stopped answering ({first}); "
+            "the run stopped; continue it with --resume RUN_DIR from its last checkpoint") from e
+
+
 def barrier(info: DistInfo) -> None:
     if info.distributed:
-        dist.barrier()
+        with _collective("a barrier"):
+            dist.barrier()
 
 
 def all_reduce_mean(x: torch.Tensor, info: DistInfo) -> torch.Tensor:
     """Mean of ``x`` over ranks (NaN/inf on any rank propagate to all)."""
     if info.distributed:
         x = x.clone()
-        dist.all_reduce(x, op=dist.ReduceOp.SUM)
+        with _collective("an all-reduce"):
+            dist.all_reduce(x, op=dist.ReduceOp.SUM)
         x /= info.world_size
     return x
 
@@ -100,7 +132,8 @@ def gather_objects(obj, info: DistInfo) -> list:
     if not info.distributed:
         return [obj]
     out = [None] * info.world_size
-    dist.all_gather_object(out, obj)
+    with _collective("gathering the RNG states"):
+        dist.all_gather_object(out, obj)
     return out
 
 
@@ -120,8 +153,11 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
 
 
-def get_rng_state() -> dict:
-    """This process's global RNG states as tensors and scalars (loadable with ``weights_only=True``)."""
+def get_rng_state(device: torch.device | None = None) -> dict:
+    """This process's global RNG states as tensors and scalars (loadable with ``weights_only=True``).
+
+    ``cuda`` holds the generator state of this process's own GPU ``device`` only (None on a CPU run),
+    so a checkpoint resumes on a machine with fewer (or differently numbered) visible GPUs."""
     np_kind, np_keys, np_pos, np_has_gauss, np_gauss = np.random.get_state()
     py_version, py_state, py_gauss = random.getstate()
     state = {
@@ -133,23 +169,30 @@ def get_rng_state() -> dict:
         "python_version": int(py_version),
         "python_state": torch.tensor(py_state, dtype=torch.int64),
         "python_gauss": py_gauss,
-        "cuda": [],
+        "cuda": None,
     }
     assert np_kind == "MT19937"
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        state["cuda"] = list(torch.cuda.get_rng_state_all())
+    if device is not None and device.type == "cuda" and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state(device)
     return state
 
 
-def set_rng_state(state: dict) -> None:
-    """Inverse of :func:`get_rng_state`."""
+def set_rng_state(state: dict, device: torch.device | None = None) -> None:
+    """Inverse of :func:`get_rng_state`: the CUDA state goes to this process's own ``device``.
+
+    (Checkpoints written before per-device states hold a list of every visible GPU's state: the
+    entry of this device's index is used when there is one.)"""
     torch.set_rng_state(state["torch"])
     np.random.set_state(("MT19937", state["numpy_keys"].numpy().astype(np.uint32), state["numpy_pos"],
                          state["numpy_has_gauss"], state["numpy_gauss"]))
     random.setstate((state["python_version"], tuple(int(v) for v in state["python_state"].tolist()),
                      state["python_gauss"]))
-    if state["cuda"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+    cuda = state.get("cuda")
+    if isinstance(cuda, (list, tuple)):  # the old layout: every visible GPU's state
+        index = (device.index or 0) if device is not None and device.type == "cuda" else None
+        cuda = cuda[index] if index is not None and index < len(cuda) else None
+    if cuda is not None and device is not None and device.type == "cuda":
+        torch.cuda.set_rng_state(cuda, device)
 
 
 # ------------------------------------------------------------------------------------------- sampling
@@ -185,7 +228,7 @@ class ResumableSampler(Sampler):
         per_step = batch_size * world_size * accum_steps
         self.steps_per_epoch = num_samples // per_step
         if self.steps_per_epoch == 0:
-            raise ValueError(
+            raise ConfigError(  # a batch too large for the data: the user's choice, exit code 2
                 f"dataset has {num_samples} samples, fewer than one optimizer step needs "
                 f"(batch {batch_size} × world {world_size} × accum {accum_steps} = {per_step})"
             )

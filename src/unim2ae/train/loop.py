@@ -10,20 +10,27 @@ Any ``nn.Module`` whose ``forward(batch)`` returns an object with ``.loss`` (sca
     unscale; grad_norm = clip(35)
     if loss or grad_norm is not finite on any rank:  # NaN/inf guard
         skip the update, log it; abort after max_bad_steps in a row
+                                                     # (and fail at the end: no finite step, or more
+                                                     #  than max_skipped_fraction of them skipped)
     else:  scaler.step(optimizer); scaler.update()
     log (rank 0);  checkpoint every ckpt_interval steps, at the end, and after a SIGTERM/SIGINT
 
 A skipped step still counts (its data was consumed), so the schedule and the data order stay on the
 same grid whether or not a step was skipped, and a resumed run replays exactly.
+
+``--resume`` loads the newest checkpoint that verifies (sizes and sha256 of its files); a damaged
+newer one is passed over with a ``resume_fallback`` event and a line on stderr naming it.
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
+import os
 import signal
 import threading
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -64,12 +71,14 @@ class NonFiniteLossError(RuntimeError):
 
 @dataclass
 class TrainState:
-    """Position of a run: optimizer steps done, epoch, steps done inside it, bad steps in a row."""
+    """Position of a run: optimizer steps done, epoch, steps done inside it, bad steps in a row,
+    skipped (non-finite) steps in the whole run."""
 
     step: int = 0
     epoch: int = 0
     step_in_epoch: int = 0
     bad_in_row: int = 0
+    skipped: int = 0
 
 
 @dataclass(frozen=True)
@@ -155,10 +164,14 @@ class _Trainer:
             self.ddp = DistributedDataParallel(
                 model, device_ids=[self.device.index] if self.device.type == "cuda" else None,
                 find_unused_parameters=cfg.find_unused_parameters)
+        # what the step calls: DDP (or the model), compiled under train.compile when a compiler works
+        self.net = self.ddp if self.ddp is not None else self.model
+        if cfg.compile:
+            self.net = compile_or_eager(self.net)
 
     # ------------------------------------------------------------------------------ checkpoints
     def save(self) -> Path | None:
-        rngs = gather_objects(get_rng_state(), self.info)  # every rank's RNG, in rank order
+        rngs = gather_objects(get_rng_state(self.device), self.info)  # every rank's RNG (own GPU only), by rank
         path = None
         if self.info.is_main:
             state = {
@@ -167,6 +180,7 @@ class _Trainer:
                 "epoch": self.state.epoch,
                 "step_in_epoch": self.state.step_in_epoch,
                 "bad_in_row": self.state.bad_in_row,
+                "skipped": self.state.skipped,
                 "total_steps": self.total_steps,
                 "world_size": self.info.world_size,
                 "optimizer": self.optimizer.state_dict(),
@@ -179,8 +193,7 @@ class _Trainer:
         barrier(self.info)
         return path
 
-    def restore(self, path: Path) -> None:
-        c = ckpt.load_checkpoint(path)
+    def restore(self, c: ckpt.Checkpoint) -> None:
         s = c.state
         if s.get("format") != STATE_FORMAT:
             raise ckpt.CheckpointError(f"{c.path}: training state format {s.get('format')!r}")
@@ -191,9 +204,9 @@ class _Trainer:
         ckpt.load_weights(self.model, c.weights, c.path)
         self.optimizer.load_state_dict(s["optimizer"])
         self.scaler.load_state_dict(s["scaler"])
-        set_rng_state(s["rng"][self.info.rank])
+        set_rng_state(s["rng"][self.info.rank], self.device)
         self.state = TrainState(step=s["step"], epoch=s["epoch"], step_in_epoch=s["step_in_epoch"],
-                                bad_in_row=s["bad_in_row"])
+                                bad_in_row=s["bad_in_row"], skipped=s.get("skipped", 0))
 
     # ------------------------------------------------------------------------------------ step
     def step(self, batches: Iterator) -> dict:
@@ -204,7 +217,7 @@ class _Trainer:
         if beta1 is not None:
             set_beta1(self.optimizer, beta1)
         self.optimizer.zero_grad(set_to_none=True)
-        net = self.ddp if self.ddp is not None else self.model
+        net = self.net
         loss_sum, terms_sum, data_s = torch.zeros((), device=self.device), {}, 0.0
         t0 = time.perf_counter()
         for k in range(cfg.accum_steps):
@@ -239,6 +252,7 @@ class _Trainer:
             if self.amp.scaler:
                 self.scaler.update()  # lowers the scale after an fp16 overflow
             st.bad_in_row += 1
+            st.skipped += 1
         else:
             self.scaler.step(self.optimizer)
             self.scaler.update()
@@ -254,6 +268,20 @@ class _Trainer:
         if beta1 is not None:
             record["beta1"] = beta1
         return record
+
+    def check_skipped(self, logger: RunLogger) -> None:
+        """Fail a run that ends with no finite step, or with more than ``max_skipped_fraction`` skipped."""
+        st, frac = self.state, self.cfg.max_skipped_fraction
+        if st.step == 0:
+            return
+        if st.skipped >= st.step or st.skipped > frac * st.step:
+            why = ("no step had a finite loss and gradient norm" if st.skipped >= st.step else
+                   f"{st.skipped} of {st.step} steps were skipped as non-finite, more than "
+                   f"train.max_skipped_fraction={frac}")
+            logger.event("abort", step=st.step, reason=why)
+            raise NonFiniteLossError(
+                f"step {st.step}: {why}; the data or the settings do not train (check-data, a lower "
+                f"train.lr, train.amp); checkpoints are under {self.run_dir / 'checkpoints'}")
 
     # ------------------------------------------------------------------------------------- run
     def run(self, stop_at: int | None, logger: RunLogger) -> TrainResult:
@@ -294,6 +322,7 @@ class _Trainer:
                     logger.event("interrupted", step=st.step)
                     return TrainResult(steps=st.step, history=history, checkpoint=last_ckpt, interrupted=True)
             del batches
+        self.check_skipped(logger)
         if st.step >= self.total_steps:
             logger.event("done", step=st.step)
         return TrainResult(steps=st.step, history=history, checkpoint=last_ckpt)
@@ -319,6 +348,44 @@ def _stop_on_signals(trainer: _Trainer):
             signal.signal(sig, h)
 
 
+def compile_or_eager(net: nn.Module) -> nn.Module:
+    """``torch.compile(net)`` when a compiler works in this environment, else ``net`` with one warning.
+
+    ``torch.compile`` is lazy: a missing C compiler or an unsupported platform shows only at the
+    first call, so a two-element function is compiled and run here first."""
+    try:
+        probe = torch.compile(lambda x: x * 2.0 + 1.0, dynamic=False)
+        if not torch.equal(probe(torch.ones(2)), torch.full((2,), 3.0)):
+            raise RuntimeError("the compiled probe computed a wrong result")
+    except Exception as e:  # any backend failure: keep training, eagerly
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+        warnings.warn(f"train.compile=true but torch.compile does not work here ({type(e).__name__}: {first}); "
+                      "training without it", RuntimeWarning, stacklevel=2)
+        return net
+    return torch.compile(net)
+
+
+def set_deterministic(on: bool, device: torch.device) -> Callable[[], None]:
+    """Deterministic kernels for bit-exact replays (warn-only: an op with no deterministic kernel
+    warns once and runs anyway); returns a function that restores the previous settings.
+
+    On GPUs also cuDNN's deterministic algorithms, no cuDNN autotuning, and a fixed cuBLAS workspace
+    (``CUBLAS_WORKSPACE_CONFIG=:4096:8`` when unset; it binds from the first cuBLAS call on)."""
+    saved = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled(),
+             torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark)
+    if on:
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        if device.type == "cuda":
+            torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = True, False
+            os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+
+    def restore() -> None:
+        torch.use_deterministic_algorithms(saved[0], warn_only=saved[1])
+        torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = saved[2], saved[3]
+
+    return restore
+
+
 def pretrain(
     model: nn.Module,
     dataset: Dataset,
@@ -330,6 +397,7 @@ def pretrain(
     resume: bool = False,
     stop_at: int | None = None,
     dist_info: DistInfo | None = None,
+    trust_pickle: bool = False,
 ) -> TrainResult:
     """Train ``model`` on ``dataset`` as ``cfg`` says; checkpoints and metrics go to ``run_dir``.
 
@@ -339,35 +407,46 @@ def pretrain(
         cfg: the training settings.
         run_dir: the run directory (``checkpoints/``, ``metrics.jsonl``, ``tb/``).
         config_yaml: the resolved run config, stored in every checkpoint.
-        resume: continue from the newest checkpoint in ``run_dir`` (error if there is none).
+        resume: continue from the newest intact checkpoint in ``run_dir`` (error if there is none).
         stop_at: stop (with a checkpoint) after this many steps — the schedule still spans the whole run.
         dist_info: where this process sits; default: read the torchrun environment.
+        trust_pickle: let a training state that needs unpickling load (only for files you trust).
+
+    Raises:
+        NonFiniteLossError: ``max_bad_steps`` non-finite steps in a row, or a run that ends with no
+            finite step or more than ``max_skipped_fraction`` of its steps skipped.
+        CheckpointError: ``resume`` and no checkpoint verifies.
+        PeerLostError: under torchrun, another process died or timed out.
     """
     run_dir = Path(run_dir)
     own_dist = dist_info is None
-    info = dist_info if dist_info is not None else init_distributed(cfg.device)
-    was_deterministic = (torch.are_deterministic_algorithms_enabled(),
-                         torch.is_deterministic_algorithms_warn_only_enabled())
-    if cfg.deterministic == "on" or (cfg.deterministic == "auto" and info.device.type == "cpu"):
-        torch.use_deterministic_algorithms(True, warn_only=True)
+    info = dist_info if dist_info is not None else init_distributed(cfg.device, cfg.dist_timeout_s)
+    restore_determinism = set_deterministic(
+        cfg.deterministic == "on" or (cfg.deterministic == "auto" and info.device.type == "cpu"), info.device)
     try:
         seed_everything(derive_seed(cfg.seed, info.rank, 0x0DE1))
         trainer = _Trainer(model, dataset, cfg, run_dir, config_yaml, collate_fn, info)
+        skipped: list[str] = []
         if resume:
-            latest = ckpt.latest_checkpoint(run_dir / "checkpoints")
-            if latest is None:
-                raise ckpt.CheckpointError(f"{run_dir}: --resume but no checkpoint under {run_dir / 'checkpoints'}")
-            trainer.restore(latest)
+            found, skipped = ckpt.load_latest_intact(run_dir / "checkpoints", trust_pickle=trust_pickle)
+            if found is None:
+                why = "".join(f"\n  {r}" for r in skipped)
+                raise ckpt.CheckpointError(
+                    f"{run_dir}: --resume but no checkpoint under {run_dir / 'checkpoints'} "
+                    f"({'none verifies' if skipped else 'none there'}){why}")
+            trainer.restore(found)
         logger = RunLogger(run_dir, trainer.total_steps, trainer.state.step, enabled=info.is_main,
                            progress=cfg.progress)
         try:
             if resume and info.is_main:
-                logger.event("resume", step=trainer.state.step, path=str(latest))
+                for reason in skipped:
+                    logger.event("resume_fallback", damaged=reason, resuming_from=str(found.path))
+                logger.event("resume", step=trainer.state.step, path=str(found.path))
             with _stop_on_signals(trainer):
                 return trainer.run(stop_at, logger)
         finally:
             logger.close()
     finally:
-        torch.use_deterministic_algorithms(was_deterministic[0], warn_only=was_deterministic[1])
+        restore_determinism()
         if own_dist:
             shutdown_distributed(info)
