@@ -46,3 +46,16 @@ def real_expected(real_frame: Path) -> dict:
 def _deterministic():
     torch.manual_seed(0)
     yield
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _index_cache_in_tmp(tmp_path_factory):
+    """Index caches that no test points elsewhere go to a temporary folder, never ``~/.cache/unim2ae``
+    (``UNIM2AE_CACHE_DIR``; subprocesses such as torchrun workers inherit it)."""
+    old = os.environ.get("UNIM2AE_CACHE_DIR")
+    os.environ["UNIM2AE_CACHE_DIR"] = str(tmp_path_factory.mktemp("unim2ae_cache"))
+    yield
+    if old is None:
+        os.environ.pop("UNIM2AE_CACHE_DIR", None)
+    else:
+        os.environ["UNIM2AE_CACHE_DIR"] = old

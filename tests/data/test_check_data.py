@@ -107,6 +107,7 @@ def test_bad_box_names_the_annotation_table(frame_copy, tmp_path, capsys):
     table.write_text(json.dumps(rows))
     assert _run(frame_copy, tmp_path) == 1
     out = capsys.readouterr().out
-    problem = f"PROBLEM sample {rows[4]['sample_token']}: {table.resolve()}: box {rows[4]['token']} "
+    # the table row is blamed, before (and instead of) any sensor file
+    problem = f"PROBLEM {table.resolve()}: sample_annotation {rows[4]['token']} field 'size': [0.0, 4.0, 1.5] "
     assert any(line.startswith(problem) and "non-positive size" in line for line in out.splitlines()), out
-    assert "FAILED: 1 problem(s)" in out
+    assert "FAILED: 1 problem(s) in 1 table file(s)" in out and "key LiDAR points" not in out

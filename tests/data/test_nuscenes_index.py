@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from unim2ae.data.dataset import count_in_image
-from unim2ae.data.errors import DataError
+from unim2ae.data.errors import DataError, TableError
 from unim2ae.data.loading import load_points
 from unim2ae.data.nuscenes import CAMERAS, CLASSES, IGNORE_LABEL, NuScenesIndex, default_cache_dir
 from unim2ae.data.transforms import transform_xyz
@@ -113,15 +113,33 @@ def test_cache_hit_roundtrip_and_invalidation(frame_copy, tmp_path, monkeypatch)
         assert ba.yaw == bb.yaw and ba.label == bb.label
         np.testing.assert_array_equal(np.isnan(ba.velocity), np.isnan(bb.velocity))
 
-    # a changed table (same content, new mtime) invalidates the cache
+    # the key is the tables' content: a new mtime alone is still a hit ...
     table = frame_copy / "v1.0-mini" / "sample.json"
     st = table.stat()
     os.utime(table, ns=(st.st_atime_ns, st.st_mtime_ns + 5_000_000_000))
     NuScenesIndex.build(frame_copy, "v1.0-mini", cache_dir=cache)
+    assert calls == []
+    # ... and a same-size edit that keeps the mtime (cp -p, rsync -a) is a rebuild
+    st = table.stat()
+    text = table.read_text()
+    scene = json.loads(text)[0]["scene_token"]
+    edited = text.replace(scene, scene[::-1])
+    assert len(edited) == len(text) and edited != text
+    table.write_text(edited)
+    os.utime(table, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert table.stat().st_size == st.st_size and table.stat().st_mtime_ns == st.st_mtime_ns
+    with pytest.raises(DataError, match=f"scene_token.*{scene[::-1]} is not in scene.json"):
+        NuScenesIndex.build(frame_copy, "v1.0-mini", cache_dir=cache)
     assert len(calls) == 1
+    table.write_text(text)
     # a different max_sweeps is a different cache entry
     NuScenesIndex.build(frame_copy, "v1.0-mini", max_sweeps=3, cache_dir=cache)
     assert len(calls) == 2 and len(list(cache.glob("index-*.npz"))) == 2
+    # the same tables under another dataroot reuse the entry (the key is the content, not the path)
+    moved = frame_copy.rename(tmp_path / "moved")
+    again = NuScenesIndex.build(moved, "v1.0-mini", cache_dir=cache)
+    assert len(calls) == 2 and again.dataroot == str(moved.resolve())
+    assert again.keyframes[0].lidar_path.startswith(str(moved.resolve()))
 
 
 def test_corrupt_cache_is_rebuilt(frame_copy, tmp_path):
@@ -132,11 +150,20 @@ def test_corrupt_cache_is_rebuilt(frame_copy, tmp_path):
     assert len(NuScenesIndex.build(frame_copy, "v1.0-mini", cache_dir=cache)) == 1
 
 
-def test_default_cache_dir(real_frame, tmp_path, monkeypatch):
-    assert default_cache_dir(tmp_path) == tmp_path / ".unim2ae_cache"
-    if not os.access(real_frame, os.W_OK):  # the shared fixture is read-only
-        monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-        assert default_cache_dir(real_frame) == tmp_path / "xdg" / "unim2ae"
+def test_default_cache_dir_is_the_user_cache(frame_copy, tmp_path, monkeypatch):
+    monkeypatch.delenv("UNIM2AE_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert default_cache_dir() == tmp_path / "xdg" / "unim2ae"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert default_cache_dir() == tmp_path / "home" / ".cache" / "unim2ae"
+    monkeypatch.setenv("UNIM2AE_CACHE_DIR", str(tmp_path / "env"))
+    assert default_cache_dir() == tmp_path / "env"
+    # never written into the (writable) dataroot by default
+    before = {p for p in frame_copy.rglob("*")}
+    NuScenesIndex.build(frame_copy, "v1.0-mini")
+    assert {p for p in frame_copy.rglob("*")} == before
+    assert len(list((tmp_path / "env").glob("index-*.npz"))) == 1
 
 
 def test_missing_version_folder_names_the_path(real_frame, tmp_path):
@@ -148,16 +175,18 @@ def test_missing_version_folder_names_the_path(real_frame, tmp_path):
 
 
 def test_unloadable_tables_are_a_data_error(frame_copy, tmp_path):
-    (frame_copy / "v1.0-mini" / "sample.json").unlink()
-    with pytest.raises(DataError, match="nuscenes-devkit cannot load"):
+    table = frame_copy / "v1.0-mini" / "sample.json"
+    table.unlink()
+    with pytest.raises(TableError, match="1 problem.*: sample: table file not found") as e:
         NuScenesIndex.build(frame_copy, "v1.0-mini", cache_dir=tmp_path)
+    assert e.value.path == str(table.resolve())
 
 
 def test_keyframe_without_a_camera_names_the_table(frame_copy, tmp_path, real_expected):
     table = frame_copy / "v1.0-mini" / "sample_data.json"
     gone = real_expected["cameras"]["CAM_BACK"]["filename"]
     table.write_text(json.dumps([r for r in json.loads(table.read_text()) if r["filename"] != gone]))
-    with pytest.raises(DataError, match="has no key-frame CAM_BACK image") as e:
+    with pytest.raises(TableError, match="has no key-frame CAM_BACK row") as e:
         NuScenesIndex.build(frame_copy, "v1.0-mini", cache_dir=tmp_path)
     assert str(e.value).startswith(f"{table.resolve()}: ")
 

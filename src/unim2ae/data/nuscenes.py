@@ -1,9 +1,12 @@
 """Index of a nuScenes-format dataroot: one typed record per keyframe, cached on disk.
 
-Built once through ``nuscenes-devkit`` (``NuScenes(version, dataroot)``), stored as numpy columns
-(:mod:`unim2ae.data.index_table`) and read back from a pickle-free ``.npz`` cache keyed by
-dataroot + version + ``max_sweeps``, invalidated when any table file of the version folder changes
-(name, size and mtime fingerprint). The records themselves are in :mod:`unim2ae.data.records`.
+Built once: the tables are read and validated first (:mod:`unim2ae.data.tables`: an unsound table
+folder is one :class:`~unim2ae.data.errors.TableError` listing every problem, before the devkit sees
+it), dangling ``prev``/``next`` links of a subset dataroot are cut (chains end there, counted and
+logged once), then ``nuscenes-devkit`` indexes the parsed tables. The result is stored as numpy
+columns (:mod:`unim2ae.data.index_table`) in a pickle-free ``.npz`` cache keyed on the content of
+the table files (:mod:`unim2ae.data.index_cache`), in the user cache directory. The records
+themselves are in :mod:`unim2ae.data.records`.
 
 Frames (a matrix ``a2b`` maps homogeneous points of frame ``a`` to frame ``b``):
 - every point, box and matrix of a keyframe is in its **key LiDAR frame** (LIDAR_TOP at the key time);
@@ -21,18 +24,21 @@ outside the 10 detection classes are kept with ``label = IGNORE_LABEL (-1)`` and
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
+import logging
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from unim2ae.data.errors import DataError
+from unim2ae.data.errors import DataError, TableError, TableProblem
+from unim2ae.data.index_cache import cache_path, default_cache_dir, tables_digest
 from unim2ae.data.index_table import KeyframeTable, columns_from_records, load_columns, load_meta, save_columns
+from unim2ae.data.plausibility import time_lag_problem
 from unim2ae.data.records import BoxRecord, CameraRecord, KeyframeRecord, SweepRecord, frozen_array
+from unim2ae.data.sample_list import exclude_samples
+from unim2ae.data.tables import cut_dangling_links, read_tables, validate_tables
 from unim2ae.geometry.transforms import invert_rigid, rigid_matrix
 
 LIDAR = "LIDAR_TOP"
@@ -71,7 +77,9 @@ CATEGORY_TO_CLASS = {
 IGNORE_LABEL = -1
 # The official scene splits exposed by the index (nuscenes.utils.splits.create_splits_scenes).
 SPLITS = ("train", "val", "test", "mini_train", "mini_val")
-CACHE_FORMAT = 2
+CACHE_FORMAT = 3
+log = logging.getLogger("unim2ae.data")
+
 
 
 # ---- building from the devkit -------------------------------------------------------------------
@@ -82,12 +90,23 @@ def _pose(nusc, sample_data: dict) -> tuple[np.ndarray, np.ndarray]:
     return rigid_matrix(cs["translation"], cs["rotation"]), rigid_matrix(ep["translation"], ep["rotation"])
 
 
-def _sweeps(nusc, lidar_sd: dict, global2lidar: np.ndarray, root: Path, max_sweeps: int) -> tuple[SweepRecord, ...]:
-    """Follow the ``prev`` links of the key LIDAR_TOP sample_data (most recent first)."""
+def _sweeps(
+    nusc, lidar_sd: dict, global2lidar: np.ndarray, root: Path, max_sweeps: int, problems: list[TableProblem]
+) -> tuple[SweepRecord, ...]:
+    """Follow the ``prev`` links of the key LIDAR_TOP sample_data (most recent first).
+
+    A chain ends at an empty ``prev`` (dangling ones were cut before). A sweep whose time lag is
+    implausible (:data:`~unim2ae.data.plausibility.MAX_TIME_LAG_S`) is added to ``problems``, blamed
+    on its ``sample_data`` row's timestamp.
+    """
     out = []
     sd = lidar_sd
     while len(out) < max_sweeps and sd["prev"]:
         sd = nusc.get("sample_data", sd["prev"])
+        lag = (int(lidar_sd["timestamp"]) - int(sd["timestamp"])) * 1e-6
+        if (why := time_lag_problem(lag)) is not None:
+            problems.append(TableProblem(str(Path(nusc.table_root) / "sample_data.json"), "sample_data", sd["token"],
+                                         "timestamp", f"sweep of key frame {lidar_sd['token']}: {why}"))
         s2e, e2g = _pose(nusc, sd)
         out.append(
             SweepRecord(
@@ -95,7 +114,7 @@ def _sweeps(nusc, lidar_sd: dict, global2lidar: np.ndarray, root: Path, max_swee
                 path=str(root / sd["filename"]),
                 timestamp_us=int(sd["timestamp"]),
                 sweep2lidar=frozen_array(global2lidar @ e2g @ s2e, (4, 4)),
-                time_lag=(int(lidar_sd["timestamp"]) - int(sd["timestamp"])) * 1e-6,
+                time_lag=lag,
             )
         )
     return tuple(out)
@@ -172,9 +191,13 @@ def _boxes(nusc, sample: dict, lidar2ego: np.ndarray, ego2global: np.ndarray) ->
 
 
 def keyframes_from_devkit(nusc, root: Path, max_sweeps: int) -> list[KeyframeRecord]:
-    """Every sample of a loaded ``NuScenes`` as a :class:`KeyframeRecord`, sorted by timestamp."""
+    """Every sample of a loaded ``NuScenes`` as a :class:`KeyframeRecord`, sorted by timestamp.
+
+    Raises:
+        TableError: a sweep's time lag is implausible (every such sweep listed).
+    """
     scenes = {s["token"]: s["name"] for s in nusc.scene}
-    out = []
+    out, problems = [], []
     for sample in nusc.sample:
         if LIDAR not in sample["data"]:
             raise DataError(
@@ -193,13 +216,42 @@ def keyframes_from_devkit(nusc, root: Path, max_sweeps: int) -> list[KeyframeRec
                 lidar_path=str(root / lidar_sd["filename"]),
                 lidar2ego=frozen_array(lidar2ego, (4, 4)),
                 ego2global=frozen_array(ego2global, (4, 4)),
-                sweeps=_sweeps(nusc, lidar_sd, invert_rigid(lidar2global), root, max_sweeps),
+                sweeps=_sweeps(nusc, lidar_sd, invert_rigid(lidar2global), root, max_sweeps, problems),
                 cameras=_cameras(nusc, sample, lidar2global, root),
                 boxes=_boxes(nusc, sample, lidar2ego, ego2global),
             )
         )
+    if problems:
+        raise TableError(nusc.table_root, problems)
     out.sort(key=lambda k: (k.timestamp_us, k.token))
     return out
+
+
+def _preloaded_devkit(tables: dict[str, list[dict]], version: str, root: Path):
+    """A ``NuScenes`` over already parsed (and validated) tables: the JSON is not read twice."""
+    from nuscenes.nuscenes import NuScenes
+
+    class PreloadedNuScenes(NuScenes):
+        def __load_table__(self, table_name):  # noqa: N807 - the devkit's own method name
+            if table_name in tables:
+                return tables[table_name]
+            return super().__load_table__(table_name)  # optional tables (lidarseg, ...)
+
+    return PreloadedNuScenes(version=version, dataroot=str(root), verbose=False)
+
+
+def load_tables(version_dir: Path, root: Path) -> tuple[dict[str, list[dict]], tuple[str, ...]]:
+    """Read and validate the tables; ``(tables with dangling links cut, notes)``.
+
+    Raises:
+        TableError: any problem in the tables (all of them listed).
+    """
+    tables, problems = read_tables(version_dir)
+    report = validate_tables(tables, version_dir, root, required_channels=(LIDAR, *CAMERAS), camera_channels=CAMERAS)
+    problems.extend(report.problems)
+    if problems:
+        raise TableError(version_dir, problems)
+    return cut_dangling_links(tables), tuple(report.notes())
 
 
 def official_splits() -> dict[str, tuple[str, ...]]:
@@ -208,24 +260,6 @@ def official_splits() -> dict[str, tuple[str, ...]]:
 
     scenes = create_splits_scenes(verbose=False)
     return {name: tuple(scenes[name]) for name in SPLITS}
-
-
-# ---- cache ------------------------------------------------------------------------------------
-def table_fingerprint(version_dir: Path) -> list[list]:
-    """``[name, size, mtime_ns]`` of every table file; any change invalidates the cached index."""
-    return [[p.name, p.stat().st_size, p.stat().st_mtime_ns] for p in sorted(version_dir.glob("*.json"))]
-
-
-def default_cache_dir(dataroot: Path) -> Path:
-    """``<dataroot>/.unim2ae_cache`` when the dataroot is writable, else ``$XDG_CACHE_HOME/unim2ae``."""
-    if os.access(dataroot, os.W_OK):
-        return dataroot / ".unim2ae_cache"
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "unim2ae"
-
-
-def cache_path(cache_dir: Path, dataroot: Path, version: str, max_sweeps: int) -> Path:
-    key = hashlib.sha1(f"{dataroot}|{version}|{max_sweeps}|{CACHE_FORMAT}".encode()).hexdigest()[:16]
-    return cache_dir / f"index-{version}-{key}.npz"
 
 
 # ---- the index --------------------------------------------------------------------------------
@@ -240,6 +274,8 @@ class NuScenesIndex:
             :mod:`unim2ae.data.index_table`).
         splits: official split name -> scene names (``SPLITS``); scenes of this dataroot that are in
             no official split are reachable through :meth:`select` with ``scenes=``.
+        notes: what was tolerated while indexing (dangling links of a subset dataroot), one line each;
+            logged once per :meth:`build`.
     """
 
     dataroot: str
@@ -247,6 +283,7 @@ class NuScenesIndex:
     max_sweeps: int
     keyframes: KeyframeTable
     splits: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    notes: tuple[str, ...] = ()
 
     @classmethod
     def build(
@@ -262,9 +299,12 @@ class NuScenesIndex:
         Args:
             max_sweeps: previous LiDAR sweeps kept per keyframe (the info converter keeps 10; the
                 dataset then uses ``DataConfig.num_sweeps`` of them).
-            cache_dir: where the cache file lives (default :func:`default_cache_dir`).
+            cache_dir: where the cache file lives (default :func:`default_cache_dir`: the user cache
+                directory, never the dataroot).
+            use_cache: read and write the cache (keyed on the tables' content).
         Raises:
-            DataError: the dataroot or its version folder is missing, or the devkit cannot load it.
+            TableError: the tables are unsound (every problem listed).
+            DataError: the dataroot or its version folder is missing or unreadable.
         """
         root = Path(dataroot).expanduser().resolve()
         version_dir = root / version
@@ -274,25 +314,28 @@ class NuScenesIndex:
             raise DataError(version_dir, f"version folder '{version}' not found in the dataroot")
         if max_sweeps < 0:
             raise ValueError(f"max_sweeps must be >= 0, got {max_sweeps}")
-        fingerprint = table_fingerprint(version_dir)
-        cache_file = cache_path(Path(cache_dir) if cache_dir else default_cache_dir(root), root, version, max_sweeps)
-        if use_cache and cache_file.is_file():
+        if not use_cache:
+            return cls._logged(cls.from_devkit(root, version, max_sweeps))
+        digest = tables_digest(version_dir)
+        cache_file = cache_path(Path(cache_dir) if cache_dir else default_cache_dir(), version, max_sweeps, digest,
+                                CACHE_FORMAT)
+        if cache_file.is_file():
             try:
                 meta = load_meta(cache_file)
-                if meta.get("format") == CACHE_FORMAT and meta.get("fingerprint") == fingerprint:
+                if meta.get("format") == CACHE_FORMAT and meta.get("tables_sha256") == digest:
                     cols, meta = load_columns(cache_file)
-                    return cls._from_columns(cols, meta, root)
-            except (OSError, ValueError, KeyError, json.JSONDecodeError):
+                    return cls._logged(cls._from_columns(cols, meta, root, version))
+            except (OSError, ValueError, KeyError, TypeError, json.JSONDecodeError):
                 pass  # an unreadable cache is rebuilt, never trusted
-        index = cls.from_devkit(root, version, max_sweeps)
-        if use_cache:
+        index = cls._logged(cls.from_devkit(root, version, max_sweeps))
+        if tables_digest(version_dir) == digest:  # the tables did not change while indexing
             meta = {
                 "format": CACHE_FORMAT,
-                "dataroot": index.dataroot,
                 "version": version,
                 "max_sweeps": max_sweeps,
                 "splits": {k: list(v) for k, v in index.splits.items()},
-                "fingerprint": fingerprint,
+                "notes": list(index.notes),
+                "tables_sha256": digest,
             }
             try:
                 save_columns(cache_file, index.keyframes.cols, meta)
@@ -302,25 +345,36 @@ class NuScenesIndex:
 
     @classmethod
     def from_devkit(cls, dataroot: str | Path, version: str, max_sweeps: int = 10) -> NuScenesIndex:
-        """Build without the cache (loads every table through ``nuscenes-devkit``)."""
-        from nuscenes.nuscenes import NuScenes
+        """Build without the cache: validate the tables (:func:`load_tables`), index them with the devkit.
 
+        Raises:
+            TableError: the tables are unsound (every problem listed).
+        """
         root = Path(dataroot).expanduser().resolve()
         version_dir = root / version
         if not version_dir.is_dir():
             raise DataError(version_dir, f"version folder '{version}' not found in the dataroot")
+        tables, notes = load_tables(version_dir, root)
         try:
-            nusc = NuScenes(version=version, dataroot=str(root), verbose=False)
-        except (AssertionError, FileNotFoundError, KeyError, json.JSONDecodeError) as e:
+            nusc = _preloaded_devkit(tables, version, root)
+        except (AssertionError, FileNotFoundError, KeyError, IndexError, TypeError, ValueError) as e:
+            # the validation above covers what the devkit reads; this is a safety net, never a traceback
             raise DataError(version_dir, f"nuscenes-devkit cannot load the tables: {type(e).__name__}: {e}") from e
         records = keyframes_from_devkit(nusc, root, max_sweeps)
         table = KeyframeTable(columns_from_records(records, root), root)
-        return cls(str(root), version, max_sweeps, table, official_splits())
+        return cls(str(root), version, max_sweeps, table, official_splits(), notes)
 
     @classmethod
-    def _from_columns(cls, cols: dict[str, np.ndarray], meta: dict, root: Path) -> NuScenesIndex:
+    def _from_columns(cls, cols: dict[str, np.ndarray], meta: dict, root: Path, version: str) -> NuScenesIndex:
         splits = {k: tuple(v) for k, v in meta["splits"].items()}
-        return cls(str(root), meta["version"], int(meta["max_sweeps"]), KeyframeTable(cols, root), splits)
+        notes = tuple(str(n) for n in meta.get("notes", ()))
+        return cls(str(root), version, int(meta["max_sweeps"]), KeyframeTable(cols, root), splits, notes)
+
+    @staticmethod
+    def _logged(index: NuScenesIndex) -> NuScenesIndex:
+        for note in index.notes:
+            log.warning("%s %s: %s", index.dataroot, index.version, note)
+        return index
 
     # ---- queries ----
     def __len__(self) -> int:
@@ -337,11 +391,19 @@ class NuScenesIndex:
         """Scene names present in this dataroot, in keyframe order."""
         return tuple(dict.fromkeys(self.keyframes.scene_names))
 
-    def select(self, split: str | None = None, scenes: Iterable[str] | None = None) -> KeyframeTable:
+    def select(
+        self, split: str | None = None, scenes: Iterable[str] | None = None, skip: Iterable[str] = ()
+    ) -> KeyframeTable:
         """Keyframes of an official split (``SPLITS``) and/or of the given scene names; both None: all.
 
+        Args:
+            skip: sample tokens to leave out (``--skip-bad-samples``; see
+                :func:`~unim2ae.data.sample_list.exclude_samples`: logged with the count, never silent).
         Returns a view (a sequence of :class:`KeyframeRecord`) sharing the index's columns.
         """
+        skip = tuple(skip)
+        if skip:
+            return exclude_samples(self.select(split, scenes), skip, f"{self.dataroot} {self.version}")
         keep = None
         if split is not None:
             if split not in self.splits:

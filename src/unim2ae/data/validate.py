@@ -1,10 +1,12 @@
 """Validation of an indexed dataroot, sample by sample; every problem is collected, none is skipped.
 
-Used by ``unim2ae check-data``. Checks per keyframe: the LiDAR file and every sweep file exist and
-are whole float32 clouds with finite values; every camera image exists, decodes and has the size the
-tables give; matrices are finite rigid transforms, intrinsics have positive focal lengths; each
-camera's calibration projects some key-frame LiDAR point into its image; boxes are finite with
-positive sizes.
+Used by ``unim2ae check-data`` once the tables passed :func:`unim2ae.data.tables.validate_tables`.
+Checks per keyframe: the LiDAR file and every sweep file exist and are whole float32 clouds with
+finite values within the documented ranges (:mod:`unim2ae.data.plausibility`); sweep time lags are in
+range; every camera image exists, decodes and has the size the tables give; matrices are finite
+rigid transforms, intrinsics have positive focal lengths; each camera's calibration projects some
+key-frame LiDAR point into its image (tried only when the key cloud itself is sound, so a bad cloud
+is blamed on the LiDAR file, not on the six images); boxes are finite with positive sizes.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import numpy as np
 from unim2ae.data.errors import DataError
 from unim2ae.data.loading import decode, load_points, open_image
 from unim2ae.data.nuscenes import KeyframeRecord
+from unim2ae.data.plausibility import time_lag_problem
 
 RIGID_TOL = 1e-4
 
@@ -96,8 +99,8 @@ def validate_keyframe(
             add(e.path, e.problem)
         if (why := rigid_problem(s.sweep2lidar, "sweep2lidar")) is not None:
             add(s.path, why)
-        if not np.isfinite(s.time_lag) or s.time_lag < 0:
-            add(s.path, f"time lag {s.time_lag} s to the key frame is not a finite non-negative number")
+        if (why := time_lag_problem(s.time_lag)) is not None:
+            add(s.path, why)
 
     in_image_counts = []
     for cam in k.cameras:
@@ -114,6 +117,8 @@ def validate_keyframe(
                     decode(img, cam.path)
             except DataError as e:
                 add(e.path, e.problem)
+            except (OSError, ValueError) as e:  # the draft of a malformed header
+                add(cam.path, f"not a readable image: {type(e).__name__}: {e}")
         kk = cam.intrinsics
         if not np.isfinite(kk).all() or kk[0, 0] <= 0 or kk[1, 1] <= 0:
             add(cam.path, f"{cam.name} intrinsics are not finite with positive focal lengths: {kk.tolist()}")
