@@ -98,19 +98,19 @@ def test_finetune_bad_inputs_are_refused(det_root, encoders, tmp_path, capsys):
     base = ["finetune", "--task", "detection", "--data", str(det_root), "--preset", "tiny", "--out",
             str(tmp_path / "r"), "--steps", "1"]
     assert main(base) == 2
-    assert "--init none" in capsys.readouterr().out
+    assert "--init none" in capsys.readouterr().err
     assert main(["finetune", "--data", str(det_root), "--init", "none", "--out", str(tmp_path / "r")]) == 2
-    assert "--task detection" in capsys.readouterr().out
+    assert "--task detection" in capsys.readouterr().err
     assert main(base + ["--init", str(tmp_path / "nothing.safetensors")]) == 2
-    assert "no such export file" in capsys.readouterr().out
+    assert "no such export file" in capsys.readouterr().err
     not_export = tmp_path / "x.safetensors"
     not_export.write_bytes(b"garbage")
     assert main(base + ["--init", str(not_export)]) == 2
-    assert "not a unim2ae export" in capsys.readouterr().out
+    assert "not a unim2ae export" in capsys.readouterr().err
     # the paper preset pastes GT objects: without a database it says how to get one
     assert main(["finetune", "--task", "detection", "--data", str(det_root), "--preset", "paper", "--init", "none",
                  "--out", str(tmp_path / "p"), "--steps", "1"]) == 2
-    assert "build-gt-database" in capsys.readouterr().out
+    assert "build-gt-database" in capsys.readouterr().err
 
 
 @pytest.mark.slow
@@ -138,7 +138,7 @@ def test_two_stage_fusion_recipe_through_the_cli(det_root, encoders, tmp_path, c
     # --fuser without --modalities both, and stage1 for a LiDAR-only run, are refused
     assert main(["finetune", *common, "--fuser", "mmim", "--init", "none", "--out", str(tmp_path / "x")]) == 2
     assert main(["finetune", *common, "--init", f"stage1={stage1}", "--out", str(tmp_path / "y")]) == 2
-    assert "second stage" in capsys.readouterr().out
+    assert "second stage" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -83,9 +83,9 @@ def test_pretrain_resume_visualize_export(demo_root, tmp_path):
 def test_bad_override_and_missing_resume_are_clear_errors(demo_root, tmp_path, capsys):
     base = ["pretrain", "--data", str(demo_root), "--preset", "tiny", "--out", str(tmp_path / "r")]
     assert main(base + ["--train.no_such_key=1"]) == 2
-    assert "no_such_key" in capsys.readouterr().out
+    assert "no_such_key" in capsys.readouterr().err
     assert main(base + ["--train.lr=fast"]) == 2
-    assert "train.lr" in capsys.readouterr().out
+    assert "train.lr" in capsys.readouterr().err
     assert main(["pretrain", "--resume", str(tmp_path / "nothing")]) == 2
 
 
@@ -129,7 +129,7 @@ def test_an_unknown_preset_is_refused_by_the_cli_and_on_resume(tmp_path, capsys)
     run.mkdir()
     (run / "config.yaml").write_text(rc.dumps(rc.run_preset("tiny")).replace("preset: tiny", "preset: huge"))
     assert main(["pretrain", "--resume", str(run)]) == 2
-    assert "unknown run preset 'huge'; known: paper, tiny" in capsys.readouterr().out
+    assert "unknown run preset 'huge'; known: paper, tiny" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -7,6 +7,9 @@ directory) over the chosen keyframes in the test setting, writes the devkit subm
 existing submission. Evaluation is nuscenes-devkit's ``DetectionEval`` (mAP, NDS, per-class AP and TP errors)
 on an official split or on named scenes (any scene of the tables, e.g. a synthetic world); the devkit's
 ``metrics_summary.json`` / ``metrics_details.json`` (and with ``--plots`` its PR / TP curves) go under ``--out``.
+
+A checkpoint that is missing, damaged (its sha256 differs) or does not fit the model is a ``CheckpointError``
+(exit code 4, from the boundary in :func:`unim2ae.cli.main`), never a result.
 """
 
 from __future__ import annotations
@@ -70,7 +73,7 @@ def run_segmentation_checkpoint(args, ck) -> int:
     from unim2ae.data.errors import DataError
     from unim2ae.downstream import run_config as frc
     from unim2ae.downstream.segmentation.metrics import MapIoU
-    from unim2ae.train.checkpoint import CheckpointError, load_weights
+    from unim2ae.train.checkpoint import load_weights
     from unim2ae.train.run_config import DataSource, open_index
 
     try:
@@ -97,7 +100,7 @@ def run_segmentation_checkpoint(args, ck) -> int:
                 batch = collate([dataset[i]])
                 metric.update(model.predict(batch), batch.masks)
         result = metric.compute()
-    except (ConfigError, CheckpointError, DataError, KeyError, ValueError) as e:
+    except (ConfigError, DataError, KeyError, ValueError) as e:
         print(f"evaluate: FAILED: {e}")
         return 1
     out = Path(args.out)
@@ -122,13 +125,13 @@ def run_checkpoint(args) -> int:
     from unim2ae.config import ConfigError
     from unim2ae.data.errors import DataError
     from unim2ae.downstream.detection.inference import load_detector, predict, write_predictions
-    from unim2ae.train.checkpoint import CheckpointError, load_checkpoint
+    from unim2ae.train.checkpoint import load_checkpoint
     from unim2ae.train.run_config import DataSource, open_index
 
     try:
         ck = load_checkpoint(args.checkpoint, with_state=False)
         meta = yaml.safe_load(ck.config_yaml)
-    except (CheckpointError, yaml.YAMLError) as e:
+    except yaml.YAMLError as e:
         print(f"evaluate: FAILED: {e}")
         return 1
     if isinstance(meta, dict) and meta.get("task") == "segmentation":
@@ -151,7 +154,7 @@ def run_checkpoint(args) -> int:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         results = write_predictions(out / "results_nusc.json", keyframes, detections)
-    except (ConfigError, CheckpointError, DataError, KeyError, ValueError) as e:
+    except (ConfigError, DataError, KeyError, ValueError) as e:
         print(f"evaluate: FAILED: {e}")
         return 1
     print(f"evaluate: checkpoint {c.path} (step {c.step}, task {cfg.task}): "

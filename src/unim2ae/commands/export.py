@@ -40,22 +40,22 @@ def parts_of(model) -> dict[str, str]:
 
 
 def run(args) -> int:
+    """Errors (a damaged checkpoint: CheckpointError, exit 4; an --out that is a directory: exit 2) propagate to
+    the one boundary in :func:`unim2ae.cli.main`."""
     from pathlib import Path
 
     from unim2ae.config import ConfigError, to_dict
     from unim2ae.train import run_config as rc
-    from unim2ae.train.checkpoint import CheckpointError, load_checkpoint, load_weights
+    from unim2ae.train.checkpoint import load_checkpoint, load_weights
     from unim2ae.train.export import export_parts
 
-    try:
-        ck = load_checkpoint(args.checkpoint, with_state=False)
-        cfg = rc.loads(ck.config_yaml, f"{ck.path}/config.yaml")
-        model = rc.build_model(cfg)
-        load_weights(model, ck.weights, ck.path)
-    except (ConfigError, CheckpointError) as e:
-        print(f"export: {e}")
-        return 2
     out = Path(args.out)
+    if out.is_dir():
+        raise ConfigError(f"{out}: --out is a directory; give a file name such as {out / 'encoders.safetensors'}")
+    ck = load_checkpoint(args.checkpoint, with_state=False)
+    cfg = rc.loads(ck.config_yaml, f"{ck.path}/config.yaml")
+    model = rc.build_model(cfg)
+    load_weights(model, ck.weights, ck.path)
     manifest = export_parts(model, parts_of(model), out, config=to_dict(cfg),
                             info={"checkpoint": str(ck.path), "step": ck.step})
     total = sum(p["num_params"] for p in manifest["parts"].values())

@@ -13,7 +13,15 @@ bar); ``RUN/init.json`` records which pre-trained tensors were loaded, which are
 
 from __future__ import annotations
 
-from unim2ae.commands.pretrain import _is_main, normalize_overrides, resume_config
+from unim2ae.commands.pretrain import (
+    _is_main,
+    add_safety_arguments,
+    check_out,
+    finish,
+    normalize_overrides,
+    resume_config,
+    write_run_files,
+)
 
 HELP = "fine-tune for 3-D detection or BEV map segmentation, from pre-training or from scratch"
 ACCEPTS_OVERRIDES = True
@@ -51,7 +59,8 @@ def add_arguments(parser) -> None:
     length.add_argument("--steps", type=int, default=None, help="run length in optimizer steps")
     parser.add_argument("--batch-size", type=int, default=None, help="samples per process per step")
     parser.add_argument("--resume", metavar="RUN_DIR", default=None,
-                        help="continue the fine-tuning run in RUN_DIR from its newest checkpoint")
+                        help="continue the fine-tuning run in RUN_DIR from its newest intact checkpoint")
+    add_safety_arguments(parser)
     parser.epilog = ("Any other setting is a dotted override, e.g. --train.lr=2e-4 --model.head.num_proposals=100 "
                      "--data.gt_paste_stop_epoch=-1 (see RUN_DIR/config.yaml for the keys).")
 
@@ -63,7 +72,6 @@ def prepare(args):
     from unim2ae.config import ConfigError
     from unim2ae.downstream import run_config as frc
     from unim2ae.train import run_config as rc
-    from unim2ae.train.checkpoint import latest_checkpoint
 
     overrides = normalize_overrides(getattr(args, "overrides", []) or [])
     if args.resume:
@@ -77,9 +85,7 @@ def prepare(args):
         raise ConfigError("give --data DATAROOT and --out RUN_DIR (or --resume RUN_DIR)")
     if args.init is None:
         raise ConfigError("give --init ENCODERS.safetensors (or a pre-training run) or --init none (from scratch)")
-    run_dir = Path(args.out)
-    if latest_checkpoint(run_dir / "checkpoints") is not None:
-        raise ConfigError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --out")
+    run_dir = check_out(args)
     segmentation = args.task == "segmentation"
     modalities = args.modalities or ("camera" if segmentation else "lidar")
     if modalities not in (("camera", "both") if segmentation else ("lidar", "both")):
@@ -110,30 +116,24 @@ def prepare(args):
 
 
 def run(args) -> int:
-    from unim2ae.config import ConfigError
-    from unim2ae.data.errors import DataError
+    """Errors propagate to the one boundary in :func:`unim2ae.cli.main` (exit codes: docs/training.md)."""
     from unim2ae.downstream import run_config as frc
-    from unim2ae.downstream.init import InitError, load_sources, report_json
-    from unim2ae.train.checkpoint import CheckpointError, write_atomic
-    from unim2ae.train.loop import NonFiniteLossError, pretrain
+    from unim2ae.downstream.init import load_sources, report_json
+    from unim2ae.train.checkpoint import write_atomic
+    from unim2ae.train.loop import pretrain
 
-    try:
-        cfg, run_dir, resume, index = prepare(args)
-        if cfg.task == "segmentation":
-            dataset = frc.build_segmentation_dataset(cfg, train=True, index=index)
-            model = frc.build_segmenter(cfg)
-        else:
-            dataset = frc.build_dataset(cfg, train=True, index=index)
-            model = frc.build_model(cfg)
-        m = cfg.model
-        reports = load_sources(model, cfg.init, m.modalities, m.fuser) if (cfg.init and not resume) else None
-    except (ConfigError, DataError, CheckpointError, InitError, KeyError, ValueError) as e:
-        print(f"finetune: {e}")
-        return 2
+    cfg, run_dir, resume, index = prepare(args)
+    if cfg.task == "segmentation":
+        dataset = frc.build_segmentation_dataset(cfg, train=True, index=index)
+        model = frc.build_segmenter(cfg)
+    else:
+        dataset = frc.build_dataset(cfg, train=True, index=index)
+        model = frc.build_model(cfg)
+    m = cfg.model
+    reports = load_sources(model, cfg.init, m.modalities, m.fuser) if (cfg.init and not resume) else None
     text = frc.dumps(cfg)
     if _is_main():
-        run_dir.mkdir(parents=True, exist_ok=True)
-        write_atomic(run_dir / "config.yaml", text)
+        write_run_files(args, run_dir, text)
         if reports is not None:
             write_atomic(run_dir / "init.json", report_json(reports) + "\n")
             for report in reports:
@@ -144,17 +144,6 @@ def run(args) -> int:
         kind = cfg.model.modalities if cfg.model.modalities != "both" else f"camera + lidar, {cfg.model.fuser} fuser"
         print(f"finetune: {verb} {run_dir} (task {cfg.task}, {kind}, preset {cfg.preset}, "
               f"{len(dataset)} samples/epoch, {sum(p.numel() for p in model.parameters()):,} parameters)")
-    try:
-        result = pretrain(model, dataset, cfg.train, run_dir, config_yaml=text, resume=resume)
-    except NonFiniteLossError as e:
-        print(f"finetune: aborted: {e}")
-        return 3
-    except (CheckpointError, DataError) as e:
-        print(f"finetune: {e}")
-        return 2
-    if _is_main():
-        last = result.history[-1] if result.history else {}
-        state = "interrupted" if result.interrupted else "done"
-        print(f"finetune: {state} at step {result.steps}; last loss {last.get('loss', float('nan')):.4f}; "
-              f"checkpoint {result.checkpoint}")
-    return 0
+    result = pretrain(model, dataset, cfg.train, run_dir, config_yaml=text, resume=resume,
+                      trust_pickle=getattr(args, "trust_pickle", False))
+    return finish(args, result)

@@ -28,9 +28,19 @@ def add_arguments(parser) -> None:
     length.add_argument("--steps", type=int, default=None, help="run length in optimizer steps")
     parser.add_argument("--batch-size", type=int, default=None, help="samples per process per step")
     parser.add_argument("--resume", metavar="RUN_DIR", default=None,
-                        help="continue the run in RUN_DIR from its newest checkpoint (its config.yaml is used)")
+                        help="continue the run in RUN_DIR from its newest intact checkpoint (its config.yaml is used)")
+    add_safety_arguments(parser)
     parser.epilog = ("Any other setting is a dotted override, e.g. --train.lr=1e-4 --train.accum_steps=4 "
                      "--model.lidar.mask_ratio=0.6 --data.num_sweeps=4 (see RUN_DIR/config.yaml for the keys).")
+
+
+def add_safety_arguments(parser) -> None:
+    """``--overwrite`` and ``--trust-pickle`` (shared with ``finetune``)."""
+    parser.add_argument("--overwrite", action="store_true",
+                        help="let a new run replace the run files (config.yaml, metrics.jsonl, checkpoints/ ...) in a "
+                        "non-empty --out; without it a non-empty --out is refused")
+    parser.add_argument("--trust-pickle", action="store_true",
+                        help="let --resume load a training state that needs unpickling (only for files you trust)")
 
 
 def normalize_overrides(extra: list[str]) -> list[str]:
@@ -84,13 +94,55 @@ def _is_main() -> bool:
     return int(os.environ.get("RANK", "0")) == 0
 
 
+def check_out(args):
+    """The ``--out`` of a new run, checked (and with ``--overwrite`` cleared) by rank 0 only: the other ranks
+    would otherwise see the ``config.yaml`` rank 0 has just written."""
+    from pathlib import Path
+
+    from unim2ae.train.run_dir import check_out as check
+
+    if getattr(args, "overwrite", False) and args.resume:
+        from unim2ae.config import ConfigError
+
+        raise ConfigError("--overwrite starts a new run; it does not go with --resume")
+    return check(args.out, overwrite=getattr(args, "overwrite", False)) if _is_main() else Path(args.out)
+
+
+def write_run_files(args, run_dir, text: str) -> None:
+    """Rank 0: (``--overwrite``: remove the previous run's files, then) create ``run_dir`` and its config.yaml."""
+    from unim2ae.train.checkpoint import write_atomic
+    from unim2ae.train.run_dir import clear_run_files
+
+    if getattr(args, "overwrite", False) and not args.resume:
+        removed = clear_run_files(run_dir)
+        if removed:
+            name = getattr(args, "command", "pretrain")
+            print(f"{name}: --overwrite: removed the previous run's {', '.join(removed)} from {run_dir}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_atomic(run_dir / "config.yaml", text)
+
+
+def finish(args, result) -> int:
+    """Print how the run ended; 0 when done, EXIT_INTERRUPTED when a signal stopped it (after a checkpoint)."""
+    from unim2ae.errors import EXIT_INTERRUPTED
+
+    if _is_main():
+        last = result.history[-1] if result.history else {}
+        state = "interrupted" if result.interrupted else "done"
+        hint = ""
+        if result.interrupted and result.checkpoint is not None:
+            hint = f" (continue with --resume {result.checkpoint.parents[1]})"
+        name = getattr(args, "command", "pretrain")
+        print(f"{name}: {state} at step {result.steps}; last loss {last.get('loss', float('nan')):.4f}; "
+              f"checkpoint {result.checkpoint}{hint}")
+    return EXIT_INTERRUPTED if result.interrupted else 0
+
+
 def prepare(args):
     """Resolve the run config and the run directory; returns ``(cfg, run_dir, resume, index)``."""
-    from pathlib import Path
 
     from unim2ae.config import ConfigError
     from unim2ae.train import run_config as rc
-    from unim2ae.train.checkpoint import latest_checkpoint
 
     overrides = normalize_overrides(getattr(args, "overrides", []) or [])
     if args.resume:
@@ -98,9 +150,7 @@ def prepare(args):
         return cfg, run_dir, True, None
     if not args.data or not args.out:
         raise ConfigError("give --data DATAROOT and --out RUN_DIR (or --resume RUN_DIR)")
-    run_dir = Path(args.out)
-    if latest_checkpoint(run_dir / "checkpoints") is not None:
-        raise ConfigError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --out")
+    run_dir = check_out(args)
     source = rc.DataSource(root=str(args.data), version=args.version or "v1.0-mini", split=args.split or "")
     index = rc.open_index(source)
     cfg = rc.resolve(args.preset or "paper", source, source_width=rc.source_width(index), epochs=args.epochs,
@@ -109,37 +159,19 @@ def prepare(args):
 
 
 def run(args) -> int:
-    from unim2ae.config import ConfigError
-    from unim2ae.data.errors import DataError
+    """Errors propagate to the one boundary in :func:`unim2ae.cli.main` (exit codes: docs/training.md)."""
     from unim2ae.train import run_config as rc
-    from unim2ae.train.checkpoint import CheckpointError, write_atomic
-    from unim2ae.train.loop import NonFiniteLossError, pretrain
+    from unim2ae.train.loop import pretrain
 
-    try:
-        cfg, run_dir, resume, index = prepare(args)
-        dataset = rc.build_dataset(cfg, train=True, index=index)
-        model = rc.build_model(cfg)
-    except (ConfigError, DataError, CheckpointError, KeyError, ValueError) as e:
-        print(f"pretrain: {e}")
-        return 2
+    cfg, run_dir, resume, index = prepare(args)
+    dataset = rc.build_dataset(cfg, train=True, index=index)
+    model = rc.build_model(cfg)
     text = rc.dumps(cfg)
     if _is_main():
-        run_dir.mkdir(parents=True, exist_ok=True)
-        write_atomic(run_dir / "config.yaml", text)
+        write_run_files(args, run_dir, text)
         verb = "resuming" if resume else "starting"
         print(f"pretrain: {verb} {run_dir} (preset {cfg.preset}, {len(dataset)} samples, "
               f"{sum(p.numel() for p in model.parameters()):,} parameters)")
-    try:
-        result = pretrain(model, dataset, cfg.train, run_dir, config_yaml=text, resume=resume)
-    except NonFiniteLossError as e:
-        print(f"pretrain: aborted: {e}")
-        return 3
-    except (CheckpointError, DataError) as e:
-        print(f"pretrain: {e}")
-        return 2
-    if _is_main():
-        last = result.history[-1] if result.history else {}
-        state = "interrupted" if result.interrupted else "done"
-        print(f"pretrain: {state} at step {result.steps}; last loss {last.get('loss', float('nan')):.4f}; "
-              f"checkpoint {result.checkpoint}")
-    return 0
+    result = pretrain(model, dataset, cfg.train, run_dir, config_yaml=text, resume=resume,
+                      trust_pickle=getattr(args, "trust_pickle", False))
+    return finish(args, result)
