@@ -16,6 +16,7 @@ Axis names: ``L`` tokens, ``H`` heads, ``Dh`` head dim, ``D`` coordinate columns
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -97,11 +98,14 @@ class WindowBucket:
         token_index: ``(n, T)`` int64 token index per slot, ``-1`` for padding (real tokens first).
         key_padding: ``(n, T)`` bool, True where the slot is padding.
         window_id: ``(n,)`` int64 the id of each window.
+        real_slots: ``(R,)`` int64 flat (row-major) positions of the real slots in ``(n * T)``; built with
+            the plan so attention never computes it (a data-dependent size: a host sync per call).
     """
 
     token_index: torch.Tensor
     key_padding: torch.Tensor
     window_id: torch.Tensor
+    real_slots: torch.Tensor
 
     @property
     def length(self) -> int:
@@ -132,6 +136,12 @@ class WindowPlan:
         return sum(b.num_windows for b in self.buckets)
 
 
+@functools.lru_cache(maxsize=64)
+def _bucket_bounds(sizes: tuple[int, ...], device: torch.device) -> torch.Tensor:
+    """The bucket lengths as a device tensor, made once per (sizes, device): no per-call host copy."""
+    return torch.tensor(sizes, dtype=torch.long, device=device)
+
+
 def plan_windows(window_id: torch.Tensor, buckets: Sequence[int] = DEFAULT_BUCKETS) -> WindowPlan:
     """Group tokens by window id and bucket the windows by token count.
 
@@ -145,8 +155,8 @@ def plan_windows(window_id: torch.Tensor, buckets: Sequence[int] = DEFAULT_BUCKE
     """
     if window_id.dim() != 1:
         raise ValueError(f"plan_windows: window_id must be (L,), got {tuple(window_id.shape)}")
-    sizes = [int(b) for b in buckets]
-    if not sizes or any(b <= 0 for b in sizes) or sorted(set(sizes)) != sizes:
+    sizes = tuple(int(b) for b in buckets)
+    if not sizes or any(b <= 0 for b in sizes) or sorted(set(sizes)) != list(sizes):
         raise ValueError(f"plan_windows: buckets must be positive and strictly increasing, got {tuple(buckets)}")
     device = window_id.device
     L = int(window_id.numel())
@@ -158,27 +168,39 @@ def plan_windows(window_id: torch.Tensor, buckets: Sequence[int] = DEFAULT_BUCKE
     start = torch.cumsum(counts, 0) - counts
     slot = torch.arange(L, device=device) - start[inverse[order]]  # in-window slot of order[i]
 
-    bucket_len = torch.tensor(sizes, dtype=torch.long, device=device)
-    level = torch.searchsorted(bucket_len, counts)  # (W,) == len(sizes) for over-size windows
+    # bucket level per window (== len(sizes) for over-size windows); the bucket lengths are host constants
+    level = torch.searchsorted(_bucket_bounds(sizes, device), counts)
     token_level = level[inverse[order]]
+    # the one host read of the plan: windows and tokens per level and the largest window (an over-size
+    # bucket's length); everything else is sliced from level-sorted orders with these host sizes
+    nl = len(sizes) + 1
+    win_per_level = torch.bincount(level, minlength=nl)
+    tok_per_level = torch.zeros(nl, dtype=counts.dtype, device=device).index_add_(0, level, counts)
+    host = torch.cat([win_per_level, tok_per_level, counts.max().view(1)]).tolist()
+    n_win, n_tok, max_count = host[:nl], host[nl : 2 * nl], host[-1]
+    # stable sorts keep window order (and so row-major slot order) inside each level
+    win_order = torch.argsort(level, stable=True)
+    tok_order = torch.argsort(token_level, stable=True)
+    win_start = torch.cumsum(win_per_level, 0) - win_per_level
+    row_of_window = torch.empty_like(level)
+    row_of_window[win_order] = torch.arange(level.numel(), device=device) - win_start[level[win_order]]
 
     out: list[WindowBucket] = []
     concat_tokens: list[torch.Tensor] = []
-    for lv in range(len(sizes) + 1):
-        win_sel = level == lv
-        n = int(win_sel.sum())
+    w0 = t0 = 0
+    for lv in range(nl):
+        n, m = n_win[lv], n_tok[lv]
         if n == 0:
             continue
-        T = sizes[lv] if lv < len(sizes) else int(counts[win_sel].max())
-        row_of_window = torch.cumsum(win_sel.long(), 0) - 1  # (W,) row in this bucket
-        tok_sel = token_level == lv
-        toks = order[tok_sel]
-        rows = row_of_window[inverse[toks]]
-        token_index = torch.full((n, T), -1, dtype=torch.long, device=device)
-        token_index[rows, slot[tok_sel]] = toks
-        pad = token_index < 0
-        out.append(WindowBucket(token_index, pad, uniq[win_sel]))
-        concat_tokens.append(token_index[~pad])
+        T = sizes[lv] if lv < len(sizes) else max_count
+        sel = tok_order[t0 : t0 + m]  # positions in ``order`` of this level's tokens, window-major
+        toks = order[sel]
+        real = row_of_window[inverse[toks]] * T + slot[sel]
+        token_index = torch.full((n * T,), -1, dtype=torch.long, device=device).index_put((real,), toks)
+        token_index = token_index.view(n, T)
+        out.append(WindowBucket(token_index, token_index < 0, uniq[win_order[w0 : w0 + n]], real))
+        concat_tokens.append(toks)  # == token_index[~key_padding] (row-major)
+        w0, t0 = w0 + n, t0 + m
     flat = torch.cat(concat_tokens)
     restore = torch.empty_like(flat)
     restore[flat] = torch.arange(L, device=device)
@@ -246,7 +268,7 @@ def window_attention(
         else:
             mask = bias.to(q.dtype).masked_fill(pad_key, float("-inf"))
         ob = F.scaled_dot_product_attention(qb, kb, vb, attn_mask=mask, dropout_p=dropout_p)
-        real = (~bucket.key_padding).flatten().nonzero()[:, 0]  # row-major, as plan.restore expects
+        real = bucket.real_slots  # row-major, as plan.restore expects
         outs.append(ob.transpose(1, 2).reshape(n * T, H, -1).index_select(0, real))  # (real slots, H, Dv)
     return torch.cat(outs).index_select(0, plan.restore)
 
