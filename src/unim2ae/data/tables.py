@@ -127,6 +127,10 @@ def _schema_problems(path: str, name: str, rows: list[dict]) -> tuple[list[Table
     return problems, index
 
 
+def _tokens_usable(rows: list[dict]) -> bool:
+    return all(isinstance(r.get("token"), str) and r["token"] for r in rows)
+
+
 def _ok(row: dict, key: str, name: str) -> bool:
     """The field is present and of its schema type (so cross-row checks do not repeat field problems)."""
     return key in row and SCHEMA[name][key](row[key]) is None
@@ -161,8 +165,11 @@ def validate_tables(
             found, index[name] = _schema_problems(where(name), name, tables[name])
             problems.extend(found)
 
+    # a table with a row whose token is unusable cannot tell a dangling reference from one to that row:
+    # the broken token is the problem, references into the table are not blamed for it
+    complete = {name for name in index if len(index[name]) == len(tables[name]) or _tokens_usable(tables[name])}
     for (name, key), target in REFS.items():
-        if name not in tables or target not in index:
+        if name not in tables or target not in complete:
             continue
         for i, row in enumerate(tables[name]):
             if _ok(row, key, name) and row[key] not in index[target]:
@@ -172,7 +179,7 @@ def validate_tables(
 
     dangling: Counter = Counter()
     for (name, key), target in LINKS.items():
-        if name not in tables or target not in index:
+        if name not in tables or target not in complete:
             continue
         for row in tables[name]:
             if _ok(row, key, name) and row[key] and row[key] not in index[target]:
@@ -230,11 +237,16 @@ def _sensor_problems(tables: Tables, index: dict, where, required: tuple[str, ..
     if "sample_data" not in tables:
         return out
     keyframes: dict[str, Counter] = {}
+    unknown = set()  # samples with a row of unknown key-frame status or channel: already a problem of that row
     for i, sd in enumerate(tables["sample_data"]):
-        if not (_ok(sd, "is_key_frame", "sample_data") and sd["is_key_frame"]):
+        if not _ok(sd, "is_key_frame", "sample_data"):
+            unknown.add(sd.get("sample_token"))
+            continue
+        if not sd["is_key_frame"]:
             continue
         channel = channel_of_calib(sd.get("calibrated_sensor_token"))
         if channel is None:
+            unknown.add(sd.get("sample_token"))
             continue
         if channel in cameras:
             for key in ("width", "height"):
@@ -245,7 +257,7 @@ def _sensor_problems(tables: Tables, index: dict, where, required: tuple[str, ..
             keyframes.setdefault(sd["sample_token"], Counter())[channel] += 1
 
     for s in tables.get("sample", []):
-        if not _ok(s, "token", "sample"):
+        if not _ok(s, "token", "sample") or s["token"] in unknown:
             continue
         have = keyframes.get(s["token"], Counter())
         for channel in required:
