@@ -28,6 +28,7 @@ Two implementations, same signature, selected by ``impl`` in :func:`deform_attn`
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import dataclass
@@ -76,7 +77,7 @@ def _check(value, shapes: Shapes, level_start, sampling_locations, attention_wei
         raise ValueError(f"deform_attn: levels hold {sum(sizes)} keys but value has S={S}")
     if level_start.device.type == "cpu" or debug.enabled():
         starts = [sum(sizes[:i]) for i in range(Lv)]
-        if level_start.tolist() != starts:
+        if not torch.equal(level_start.cpu().long(), torch.tensor(starts, dtype=torch.long)):
             raise ValueError(f"deform_attn: level_start {level_start.tolist()} != cumulative sizes {starts}")
     if sampling_locations.dim() != 6 or sampling_locations.shape[0] != B or sampling_locations.shape[2:4] != (H, Lv):
         raise ValueError(
@@ -337,8 +338,7 @@ def deform_attn_gather(
     dtype = torch.promote_types(value.dtype, sampling_locations.dtype)
     return _GatherDeformAttn.apply(
         value.to(dtype).contiguous(),
-        torch.tensor(shapes, dtype=torch.long).to(value.device),  # host -> device copy, no sync
-        level_start.long().to(value.device),
+        *level_tensors(shapes, value.device)[:2],  # made once per (shapes, device): no per-call copy
         sampling_locations.to(dtype).contiguous(),
         attention_weights.to(dtype).contiguous(),
         int(chunk_bytes),
@@ -376,6 +376,17 @@ def deform_attn(
 def auto_impl(device: torch.device) -> str:
     """The implementation ``impl="auto"`` picks on ``device``: measured ahead on the CPU only."""
     return "gather" if device.type == "cpu" else "reference"
+
+
+@functools.lru_cache(maxsize=256)
+def level_tensors(shapes: Shapes, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Device constants of static level shapes, built once per ``(shapes, device)`` (a host -> device copy
+    per call would synchronise a GPU): ``(Lv, d)`` int64 sizes slowest axis first, ``(Lv,)`` int64 level
+    starts, ``(Lv, d)`` fp32 sizes fastest axis first (the coordinates' order). Treat them as read-only."""
+    sizes = [math.prod(s) for s in shapes]
+    return (torch.tensor(shapes, dtype=torch.long, device=device),
+            torch.tensor([sum(sizes[:i]) for i in range(len(sizes))], dtype=torch.long, device=device),
+            torch.tensor([s[::-1] for s in shapes], dtype=torch.float32, device=device))
 
 
 def level_starts(spatial_shapes) -> torch.Tensor:

@@ -88,14 +88,20 @@ def merge_children(
     index_map[n, y, x] = torch.arange(coords_nyx.shape[0], device=coords_nyx.device)
     # parents = tokens at the top-left of their block; raster order is kept by the filter
     top_left = (y % 2 == 0) & (x % 2 == 0)
-    pn, py, px = n[top_left], y[top_left], x[top_left]
+    L = coords_nyx.shape[0]
+    # shapes only: a visible token outside a complete block leaves the count short (no host sync)
+    if L % 4:
+        raise ValueError("patch merging: some visible tokens belong to no complete 2×2 block")
+    if debug.enabled() and int(top_left.sum()) * 4 != L:  # a value check: a host sync
+        raise ValueError("patch merging: some visible tokens belong to no complete 2×2 block")
+    # complete blocks: exactly L / 4 parents; a stable sort lists them in raster order without the
+    # data-dependent size (host sync) of boolean indexing
+    parents = torch.argsort((~top_left).to(torch.int8), stable=True)[: L // 4]
+    pn, py, px = n[parents], y[parents], x[parents]
     children = torch.stack(
         [index_map[pn, py, px], index_map[pn, py + 1, px], index_map[pn, py, px + 1], index_map[pn, py + 1, px + 1]],
         dim=1,
     )
-    # shapes only: a visible token outside a complete block leaves the count short (no host sync)
-    if 4 * children.shape[0] != coords_nyx.shape[0]:
-        raise ValueError("patch merging: some visible tokens belong to no complete 2×2 block")
     if debug.enabled() and children.numel() and bool((children < 0).any()):  # a value check: a host sync
         raise ValueError("patch merging: a 2×2 block is only partly visible (the mask must live on the final grid)")
     return torch.stack([pn, py // 2, px // 2], dim=1), children

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from unim2ae.geometry.precision import full_precision
-from unim2ae.ops.deform_attn import deform_attn, level_starts, static_shapes
+from unim2ae.ops.deform_attn import deform_attn, level_starts, level_tensors, static_shapes
 
 
 def msda_offset_bias(heads: int, levels: int, points: int, ndim: int) -> torch.Tensor:
@@ -82,7 +82,7 @@ class DeformableAttention(nn.Module):
         with full_precision():  # locations and weights in fp32 whatever autocast says (geometry)
             attn = logits.float().softmax(-1).view(B, Q, H, Lv, K)
             # (Lv, d) sizes, fastest axis first like the coordinates; offsets are in cells of each level
-            size = torch.tensor([s[::-1] for s in shapes], dtype=torch.float32).to(query.device)
+            size = level_tensors(shapes, query.device)[2]  # cached per device: no host -> device copy per call
             loc = reference.float().view(B, Q, 1, 1, 1, A, d) + off.float() / size.view(1, 1, 1, Lv, 1, 1, d)
             loc = loc.reshape(B, Q, H, Lv, K, d)
         out = deform_attn(v, shapes, level_starts(shapes), loc, attn, impl=self.impl)
