@@ -70,7 +70,7 @@ def report(command: str, exc: BaseException, debug: bool = False) -> int:
     code, family = classify(exc)
     if debug:
         traceback.print_exception(exc, file=sys.stderr)
-    text = message_of(exc).strip().replace("\n", " | ")
+    text = message_of(exc).strip()  # a DataError listing every table problem keeps one problem per line
     if code == EXIT_INTERNAL:
         hint = "" if debug else "; rerun with --debug for the traceback and please report it"
         print(f"unim2ae {command}: internal error: {type(exc).__name__}: {text}{hint}", file=sys.stderr)

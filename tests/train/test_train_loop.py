@@ -230,3 +230,56 @@ def test_persistent_workers_get_each_epoch_and_fresh_augmentation(tmp_path):
             _, i, value = tok.split("/")
             by_index.setdefault(i, []).append(value)
     assert len(by_index) == 4 and all(len(set(v)) == 3 for v in by_index.values())  # fresh every epoch
+
+
+def test_resume_passes_over_a_damaged_newest_checkpoint_and_replays_exactly(tmp_path):
+    full, _ = _run(tmp_path, "full", steps=6, ckpt_interval=2)
+    _run(tmp_path, "dmg", steps=6, ckpt_interval=2, stop_at=4)  # checkpoints 2 and 4
+    state = tmp_path / "dmg" / "checkpoints" / "step_00000004" / "train_state.pt"
+    data = bytearray(state.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # the optimizer state, same size
+    state.write_bytes(bytes(data))
+    second, _ = _run(tmp_path, "dmg", steps=6, ckpt_interval=2, resume=True)
+    assert [r["step"] for r in second.history] == [3, 4, 5, 6]  # from step 2
+    assert _losses(second) == _losses(full)[2:]
+    fallback = [r for r in read_metrics(tmp_path / "dmg") if r.get("event") == "resume_fallback"]
+    assert len(fallback) == 1 and "step_00000004/train_state.pt: damaged" in fallback[0]["damaged"]
+    assert fallback[0]["resuming_from"].endswith("step_00000002")
+
+
+def test_rng_state_holds_only_its_own_device_and_reads_the_old_layout():
+    from unim2ae.train.distributed import get_rng_state, set_rng_state
+
+    cpu = torch.device("cpu")
+    state = get_rng_state(cpu)
+    assert state["cuda"] is None
+    a = torch.rand(3)
+    set_rng_state({**state, "cuda": [torch.zeros(8, dtype=torch.uint8)] * 3}, cpu)  # old: every visible GPU's
+    assert torch.equal(torch.rand(3), a)
+
+
+def test_compile_falls_back_to_eager_with_one_warning(monkeypatch):
+    from unim2ae.train import loop
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no C compiler found\nmore text")
+
+    net = torch.nn.Linear(2, 2)
+    monkeypatch.setattr(loop.torch, "compile", broken)
+    with pytest.warns(RuntimeWarning, match="train.compile=true but torch.compile does not work here.*no C compiler"):
+        assert loop.compile_or_eager(net) is net
+
+
+def test_compile_flag_reaches_the_step(tmp_path, monkeypatch):
+    from unim2ae.train import loop
+
+    wrapped = []
+
+    def fake_compile(net, **kwargs):  # the probe gets a lambda; the model gets wrapped (recorded, run eagerly)
+        if isinstance(net, torch.nn.Module):
+            wrapped.append(net)
+        return net
+
+    monkeypatch.setattr(loop.torch, "compile", fake_compile)
+    result, model = _run(tmp_path, "compiled", steps=1, compile=True)
+    assert wrapped == [model] and result.steps == 1

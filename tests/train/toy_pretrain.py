@@ -114,7 +114,12 @@ def main(argv: list[str] | None = None) -> int:
     cfg = toy_config(steps=a.steps, batch_size=a.batch_size, accum_steps=a.accum, ckpt_interval=a.ckpt_interval,
                      num_workers=a.workers)
     model = build_toy_model(mask_ratio=a.mask_ratio, dropout=a.dropout)
-    result = pretrain(model, ToyDataset(), cfg, a.out, config_yaml="toy: true\n", resume=a.resume)
+    try:
+        result = pretrain(model, ToyDataset(), cfg, a.out, config_yaml="toy: true\n", resume=a.resume)
+    except Exception as e:  # the CLI's boundary: one line and the family's exit code
+        from unim2ae.errors import report
+
+        return report("toy", e)
     if a.history and int(os.environ.get("RANK", "0")) == 0:  # one writer: two ranks racing on one file corrupt it
         with open(a.history, "w") as f:
             json.dump(result.history, f)
