@@ -77,7 +77,8 @@ def _check(value, shapes: Shapes, level_start, sampling_locations, attention_wei
         raise ValueError(f"deform_attn: levels hold {sum(sizes)} keys but value has S={S}")
     if level_start.device.type == "cpu" or debug.enabled():
         starts = [sum(sizes[:i]) for i in range(Lv)]
-        if not torch.equal(level_start.cpu().long(), torch.tensor(starts, dtype=torch.long)):
+        host = level_start if level_start.device.type == "cpu" else level_start.cpu()  # debug only: a sync
+        if not torch.equal(host.long(), torch.tensor(starts, dtype=torch.long)):
             raise ValueError(f"deform_attn: level_start {level_start.tolist()} != cumulative sizes {starts}")
     if sampling_locations.dim() != 6 or sampling_locations.shape[0] != B or sampling_locations.shape[2:4] != (H, Lv):
         raise ValueError(

@@ -38,16 +38,20 @@ class Voxelization:
 def _check(xyz: torch.Tensor, batch_idx: torch.Tensor, grid: VoxelGrid) -> None:
     if xyz.dim() != 2 or xyz.shape[1] < 3 or batch_idx.shape != xyz.shape[:1]:
         raise ValueError(f"voxelize: points must be (P, >=3) and batch_idx (P,), got {xyz.shape}, {batch_idx.shape}")
-    if not bool(torch.isfinite(xyz[:, :3]).all()):
-        raise ValueError("voxelize: points contain NaN or inf coordinates")
     inside = grid.in_range(xyz[:, :3].float())
-    if not bool(inside.all()):
+    # the three value checks in one host read (one sync, not three)
+    finite, all_inside, negative = torch.stack(
+        [torch.isfinite(xyz[:, :3]).all(), inside.all(), (batch_idx < 0).any()]
+    ).tolist()
+    if not finite:
+        raise ValueError("voxelize: points contain NaN or inf coordinates")
+    if not all_inside:
         n = int((~inside).sum())
         raise ValueError(
             f"voxelize: {n} of {len(xyz)} points lie outside the grid range {grid.point_cloud_range}; "
             "crop them first (see crop_to_grid)"
         )
-    if batch_idx.numel() and int(batch_idx.min()) < 0:
+    if negative:
         raise ValueError("voxelize: negative batch index")
 
 
