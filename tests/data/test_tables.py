@@ -14,13 +14,12 @@ from unim2ae.cli import main
 from unim2ae.data.errors import DataError, TableError
 from unim2ae.data.nuscenes import CAMERAS, LIDAR, NuScenesIndex
 from unim2ae.data.sample_list import read_sample_list
-from unim2ae.data.tables import read_tables, validate_tables
+from unim2ae.data.tables import check_tables, validate_tables
 
 
 def _validate(root: Path):
-    tables, problems = read_tables(root / VERSION)
-    report = validate_tables(tables, root / VERSION, root, required_channels=(LIDAR, *CAMERAS), camera_channels=CAMERAS)
-    return problems + list(report.problems), report
+    _, report = check_tables(root / VERSION, root, required_channels=(LIDAR, *CAMERAS), camera_channels=CAMERAS)
+    return list(report.problems), report
 
 
 def _check(root: Path, cache: Path, *extra: str) -> int:

@@ -30,12 +30,11 @@ def add_arguments(parser) -> None:
 def _table_stage(root, version: str) -> int | None:
     """Print every table problem; 1 when there is any, ``None`` when the tables are sound."""
     from unim2ae.data.nuscenes import CAMERAS, LIDAR
-    from unim2ae.data.tables import read_tables, validate_tables
+    from unim2ae.data.tables import check_tables
 
     version_dir = root / version
-    tables, problems = read_tables(version_dir)
-    report = validate_tables(tables, version_dir, root, required_channels=(LIDAR, *CAMERAS), camera_channels=CAMERAS)
-    problems.extend(report.problems)
+    _, report = check_tables(version_dir, root, required_channels=(LIDAR, *CAMERAS), camera_channels=CAMERAS)
+    problems = report.problems
     for note in report.notes():
         print(f"note: {note}")
     for p in problems:

@@ -38,7 +38,7 @@ from unim2ae.data.index_table import KeyframeTable, columns_from_records, load_c
 from unim2ae.data.plausibility import time_lag_problem
 from unim2ae.data.records import BoxRecord, CameraRecord, KeyframeRecord, SweepRecord, frozen_array
 from unim2ae.data.sample_list import exclude_samples
-from unim2ae.data.tables import cut_dangling_links, read_tables, validate_tables
+from unim2ae.data.tables import check_tables, cut_dangling_links
 from unim2ae.geometry.transforms import invert_rigid, rigid_matrix
 
 LIDAR = "LIDAR_TOP"
@@ -246,11 +246,9 @@ def load_tables(version_dir: Path, root: Path) -> tuple[dict[str, list[dict]], t
     Raises:
         TableError: any problem in the tables (all of them listed).
     """
-    tables, problems = read_tables(version_dir)
-    report = validate_tables(tables, version_dir, root, required_channels=(LIDAR, *CAMERAS), camera_channels=CAMERAS)
-    problems.extend(report.problems)
-    if problems:
-        raise TableError(version_dir, problems)
+    tables, report = check_tables(version_dir, root, required_channels=(LIDAR, *CAMERAS), camera_channels=CAMERAS)
+    if report.problems:
+        raise TableError(version_dir, report.problems)
     return cut_dangling_links(tables), tuple(report.notes())
 
 

@@ -142,6 +142,7 @@ def validate_tables(
     dataroot: str | Path | None = None,
     required_channels: tuple[str, ...] = (),
     camera_channels: tuple[str, ...] = (),
+    incomplete: frozenset[str] = frozenset(),
 ) -> TableReport:
     """Every problem of the parsed tables (see the module docstring).
 
@@ -152,6 +153,8 @@ def validate_tables(
         dataroot: where ``map.filename`` must exist (not checked when ``None``).
         required_channels: channels every sample needs one key-frame ``sample_data`` row of.
         camera_channels: channels whose key frames need a positive image size.
+        incomplete: tables that lost rows while reading (rows that are not objects): references
+            into them are not blamed (the lost row is the problem).
     """
     version_dir = Path(version_dir)
 
@@ -167,7 +170,10 @@ def validate_tables(
 
     # a table with a row whose token is unusable cannot tell a dangling reference from one to that row:
     # the broken token is the problem, references into the table are not blamed for it
-    complete = {name for name in index if len(index[name]) == len(tables[name]) or _tokens_usable(tables[name])}
+    complete = {
+        name for name in index
+        if name not in incomplete and (len(index[name]) == len(tables[name]) or _tokens_usable(tables[name]))
+    }
     for (name, key), target in REFS.items():
         if name not in tables or target not in complete:
             continue
@@ -189,6 +195,19 @@ def validate_tables(
     problems.extend(_sensor_problems(tables, index, where, required_channels, camera_channels))
     problems.extend(_map_problems(tables, where("map"), dataroot))
     return TableReport(tuple(problems), dict(dangling))
+
+
+def check_tables(
+    version_dir: str | Path,
+    dataroot: str | Path | None = None,
+    required_channels: tuple[str, ...] = (),
+    camera_channels: tuple[str, ...] = (),
+) -> tuple[Tables, TableReport]:
+    """:func:`read_tables` then :func:`validate_tables`: ``(tables, report)`` with every problem of both."""
+    tables, read_problems = read_tables(version_dir)
+    incomplete = frozenset(p.table for p in read_problems if p.token is not None)
+    report = validate_tables(tables, version_dir, dataroot, required_channels, camera_channels, incomplete)
+    return tables, TableReport((*read_problems, *report.problems), report.dangling)
 
 
 def _chain_time_problems(tables: Tables, index: dict, path: str) -> list[TableProblem]:
@@ -222,7 +241,13 @@ def _sensor_problems(tables: Tables, index: dict, where, required: tuple[str, ..
         if j is None or not _ok(calibs[j], "sensor_token", "calibrated_sensor"):
             return None
         k = index["sensor"].get(calibs[j]["sensor_token"])
-        return sensors[k].get("channel") if k is not None else None
+        return sensors[k]["channel"] if k is not None and _ok(sensors[k], "channel", "sensor") else None
+
+    present = {s["channel"] for s in sensors if _ok(s, "channel", "sensor")}
+    for channel in required:
+        if channel not in present and _tokens_usable(sensors) and all(_ok(s, "channel", "sensor") for s in sensors):
+            out.append(TableProblem(where("sensor"), "sensor", None, "channel", f"no sensor row has channel {channel}"))
+    required = tuple(c for c in required if c in present)
 
     camera_sensors = {
         s["token"] for s in sensors if _ok(s, "token", "sensor") and s.get("modality") == "camera"
@@ -237,6 +262,7 @@ def _sensor_problems(tables: Tables, index: dict, where, required: tuple[str, ..
     if "sample_data" not in tables:
         return out
     keyframes: dict[str, Counter] = {}
+    orphans = False
     unknown = set()  # samples with a row of unknown key-frame status or channel: already a problem of that row
     for i, sd in enumerate(tables["sample_data"]):
         if not _ok(sd, "is_key_frame", "sample_data"):
@@ -248,13 +274,20 @@ def _sensor_problems(tables: Tables, index: dict, where, required: tuple[str, ..
         if channel is None:
             unknown.add(sd.get("sample_token"))
             continue
+        if index["sample_data"].get(sd.get("token"), i) != i:
+            continue  # a duplicated row: its own problem, not a second key frame
         if channel in cameras:
             for key in ("width", "height"):
                 if _ok(sd, key, "sample_data") and sd[key] <= 0:
                     out.append(TableProblem(where("sample_data"), "sample_data", _row_id(sd, i), key,
                                             f"{sd[key]} is not a positive image size of the {channel} key frame"))
-        if isinstance(sd.get("sample_token"), str):
+        if _ok(sd, "sample_token", "sample_data") and sd["sample_token"] in index.get("sample", {}):
             keyframes.setdefault(sd["sample_token"], Counter())[channel] += 1
+        else:
+            orphans = True  # a key frame of an unknown sample: that row is the problem
+
+    if orphans:
+        return out
 
     for s in tables.get("sample", []):
         if not _ok(s, "token", "sample") or s["token"] in unknown:
