@@ -7,12 +7,18 @@ seeds), so only the decode differs.
 
     python benchmarks/loader.py [--samples 20] [--dataroot PATH] [--tiny]
 
+Also: the per-stage milliseconds of one training sample (each pipeline function of
+``unim2ae.data.dataset`` wrapped with a timer; ``other`` = the rest of ``make_sample``), collation of
+a batch of 4, and the samples/s of a LiDAR-only and a camera-only dataset (``modalities=``). Every
+rate is one process, i.e. per DataLoader worker.
+
 Ends with ``name: value`` lines, the last one ``decode_speedup: X`` (train pipeline, draft / full).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import tempfile
 import time
@@ -21,6 +27,8 @@ from pathlib import Path
 
 import torch
 
+from unim2ae.data import dataset as dataset_mod
+from unim2ae.data.batch import collate
 from unim2ae.data.config import DataConfig
 from unim2ae.data.dataset import PretrainDataset
 from unim2ae.data.nuscenes import NuScenesIndex
@@ -47,6 +55,54 @@ def interleaved_rates(datasets: dict[str, PretrainDataset], samples: int) -> dic
     return {name: 1.0 / statistics.median(t) for name, t in times.items()}
 
 
+STAGES = ("load_key", "load_multisweep", "transform_xyz", "in_data_range", "load_augmented_image",
+          "normalize_images", "fold_lidar2img", "box_array", "transform_boxes", "sample_image_aug", "sample_lidar_aug")
+
+
+@contextlib.contextmanager
+def stage_timers(totals: dict[str, float]):
+    """Wrap the pipeline functions the dataset module calls (and its calibration check) with timers."""
+    saved = {name: getattr(dataset_mod, name) for name in STAGES}
+    saved_check = PretrainDataset.check_calibration
+
+    def timed(name, fn):
+        def run(*a, **k):
+            t = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                totals[name] = totals.get(name, 0.0) + time.perf_counter() - t
+        return run
+
+    try:
+        for name, fn in saved.items():
+            setattr(dataset_mod, name, timed(name, fn))
+        PretrainDataset.check_calibration = timed("check_calibration", saved_check)
+        yield
+    finally:
+        for name, fn in saved.items():
+            setattr(dataset_mod, name, fn)
+        PretrainDataset.check_calibration = saved_check
+
+
+def stage_profile(ds: PretrainDataset, samples: int) -> dict[str, float]:
+    """Milliseconds per sample of each pipeline stage (median over ``samples`` samples)."""
+    per: dict[str, list[float]] = {}
+    for epoch in range(samples):
+        totals: dict[str, float] = {}
+        ds.set_epoch(epoch)
+        with stage_timers(totals):
+            t = time.perf_counter()
+            ds[epoch % len(ds)]
+            total = time.perf_counter() - t
+        # load_multisweep's own time excludes the transform_xyz calls it makes (counted there)
+        totals["other"] = total - sum(totals.values())
+        totals["sample"] = total
+        for k, v in totals.items():
+            per.setdefault(k, []).append(v * 1e3)
+    return {k: statistics.median(v) for k, v in per.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataroot", default=str(DEFAULT_ROOT))
@@ -67,12 +123,26 @@ def main() -> None:
         }
         for name, rate in interleaved_rates(datasets, args.samples).items():
             results[mode, name] = rate
+    for mod in ("lidar", "camera"):
+        ds = {mod: PretrainDataset(index, base, GRID, train=True, seed=0, modalities=mod)}
+        results["train", mod] = interleaved_rates(ds, args.samples)[mod]
+    profile = stage_profile(PretrainDataset(index, base, GRID, train=True, seed=0), args.samples)
+    batch = [PretrainDataset(index, base, GRID, train=True, seed=s)[0] for s in range(4)]
+    t = time.perf_counter()
+    collate(batch)
+    collate_ms = (time.perf_counter() - t) * 1e3
     sample = PretrainDataset(index, base, GRID, train=False)[0]
     print(f"points_per_sample: {sample.points.shape[0]}")
     print(f"images_per_sample: {tuple(sample.images.shape)}")
+    for name, ms in sorted(profile.items(), key=lambda kv: -kv[1]):
+        print(f"stage_ms_{name}: {ms:.2f}")
+    print(f"collate_ms_batch_4: {collate_ms:.2f}")
+    print(f"train_samples_per_s_lidar_only: {results['train', 'lidar']:.2f}")
+    print(f"train_samples_per_s_camera_only: {results['train', 'camera']:.2f}")
     for mode in ("train", "test"):
         print(f"{mode}_samples_per_s_full_decode: {results[mode, 'full']:.2f}")
         print(f"{mode}_samples_per_s_draft_decode: {results[mode, 'draft']:.2f}")
+    print(f"samples_per_s_per_worker: {results['train', 'draft']:.2f}")
     print(f"test_decode_speedup: {results['test', 'draft'] / results['test', 'full']:.2f}")
     print(f"decode_speedup: {results['train', 'draft'] / results['train', 'full']:.2f}")
 

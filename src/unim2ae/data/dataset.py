@@ -31,7 +31,7 @@ from unim2ae.data.nuscenes import KeyframeRecord, NuScenesIndex
 from unim2ae.data.transforms import (
     LidarAug,
     load_augmented_image,
-    normalize_image,
+    normalize_images,
     sample_image_aug,
     sample_lidar_aug,
     transform_boxes,
@@ -42,6 +42,7 @@ from unim2ae.geometry.projection import in_image, project_points
 from unim2ae.geometry.voxel_grid import VoxelGrid
 
 BOX_DIM = 9  # (x, y, z, l, w, h, yaw, vx, vy)
+MODALITIES = ("both", "lidar", "camera")
 
 
 # ---- pure helpers ----------------------------------------------------------------------------------
@@ -55,8 +56,23 @@ def data_range(grid: VoxelGrid, margin: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def in_data_range(xyz: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """``(P, 3)`` -> ``(P,)`` bool, strictly inside ``(lo, hi)`` (the official PointsRangeFilter rule)."""
-    return ((xyz > lo) & (xyz < hi)).all(axis=1)
+    """``(P, D)`` -> ``(P,)`` bool, strictly inside ``(lo, hi)`` ``(D,)`` (the official PointsRangeFilter rule).
+
+    float32 coordinates are compared with float32 bounds that give exactly the float64 comparison
+    (``x > lo`` iff ``x >`` the largest float32 ``<= lo``; ``x < hi`` iff ``x <`` the smallest float32
+    ``>= hi``), column by column, so no float64 copy of the points is made."""
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    if xyz.dtype != np.float32:
+        return ((xyz > lo) & (xyz < hi)).all(axis=1)
+    lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
+    lo32 = np.where(lo32 > lo, np.nextafter(lo32, np.float32(-np.inf)), lo32)
+    hi32 = np.where(hi32 < hi, np.nextafter(hi32, np.float32(np.inf)), hi32)
+    keep = np.ones(len(xyz), dtype=bool)
+    for a in range(xyz.shape[1]):
+        col = xyz[:, a]
+        keep &= col > lo32[a]
+        keep &= col < hi32[a]
+    return keep
 
 
 def count_in_image(xyz: np.ndarray, lidar2img: np.ndarray, width: int, height: int) -> int:
@@ -64,6 +80,14 @@ def count_in_image(xyz: np.ndarray, lidar2img: np.ndarray, width: int, height: i
     xyz_t = torch.from_numpy(np.ascontiguousarray(xyz, dtype=np.float32))
     uv, _, front = project_points(xyz_t, torch.from_numpy(np.asarray(lidar2img, dtype=np.float64)))
     return int(in_image(uv, front, width, height).sum())
+
+
+def projects_any(xyz: np.ndarray, lidar2img: np.ndarray, width: int, height: int, stride: int = 64) -> bool:
+    """``count_in_image(...) > 0``, answered from every ``stride``-th point first (a calibrated camera
+    sees thousands of points, so the subset almost always decides); all points only when it sees none."""
+    if len(xyz) > stride and count_in_image(xyz[::stride], lidar2img, width, height) > 0:
+        return True
+    return count_in_image(xyz, lidar2img, width, height) > 0
 
 
 def box_array(keyframe: KeyframeRecord) -> tuple[np.ndarray, np.ndarray]:
@@ -126,6 +150,11 @@ class PretrainDataset(torch.utils.data.Dataset):
         grid: the voxel grid; the data range filter is derived from it.
         train: random augmentation; ``False`` is the deterministic test setting.
         seed: base seed; call :meth:`set_epoch` each epoch for fresh augmentations.
+        modalities: what the model reads (``UniM2AEConfig.modalities``). ``"lidar"``: no image is
+            opened or decoded (the sample has zero cameras: ``images (0, 3, H, W)``, ``lidar2img``
+            and ``img_aug (0, 4, 4)``); ``"camera"``: no sweep is loaded (``points (0, 5)``; the key
+            frame is still read for the calibration check when ``cfg.check_projection``). Every
+            random draw is made in all cases, so the loaded modality is the same as with ``"both"``.
     """
 
     def __init__(
@@ -135,7 +164,10 @@ class PretrainDataset(torch.utils.data.Dataset):
         grid: VoxelGrid,
         train: bool = True,
         seed: int = 0,
+        modalities: str = "both",
     ) -> None:
+        if modalities not in MODALITIES:
+            raise ValueError(f"PretrainDataset: modalities must be one of {MODALITIES}, got {modalities!r}")
         if isinstance(keyframes, NuScenesIndex):
             keyframes = keyframes.keyframes
         # a KeyframeTable stays columnar (cheap to share with DataLoader workers); lists are kept as given
@@ -145,7 +177,16 @@ class PretrainDataset(torch.utils.data.Dataset):
         self.train = train
         self.seed = int(seed)
         self.epoch = 0
+        self.modalities = modalities
         self.range_lo, self.range_hi = data_range(grid, cfg.range_margin)
+
+    @property
+    def loads_points(self) -> bool:
+        return self.modalities in ("both", "lidar")
+
+    @property
+    def loads_images(self) -> bool:
+        return self.modalities in ("both", "camera")
 
     def __len__(self) -> int:
         return len(self.keyframes)
@@ -166,7 +207,7 @@ class PretrainDataset(torch.utils.data.Dataset):
     def check_calibration(self, keyframe: KeyframeRecord, key_xyz: np.ndarray) -> None:
         """Raise when a camera's raw calibration projects none of the key-frame points into its image."""
         for cam in keyframe.cameras:
-            if count_in_image(key_xyz, cam.lidar2img, cam.width, cam.height) == 0:
+            if not projects_any(key_xyz, cam.lidar2img, cam.width, cam.height):
                 raise DataError(
                     cam.path,
                     f"{cam.name} calibration projects none of the {len(key_xyz)} key LiDAR points of sample "
@@ -175,28 +216,39 @@ class PretrainDataset(torch.utils.data.Dataset):
 
     def make_sample(self, keyframe: KeyframeRecord, rng: np.random.Generator | None) -> Sample:
         cfg = self.cfg
-        key = load_key(keyframe, cfg)
-        if cfg.check_projection:
+        # random draws in a fixed order whatever is loaded: sweeps, LiDAR aug, images, point shuffle
+        key = load_key(keyframe, cfg) if self.loads_points or cfg.check_projection else None
+        if cfg.check_projection and self.loads_images:
             self.check_calibration(keyframe, key[:, :3])
-        points = load_multisweep(keyframe, cfg, rng, key=key)
+        if self.loads_points:
+            points = load_multisweep(keyframe, cfg, rng, key=key)
+        else:
+            sweep_choice(len(keyframe.sweeps), cfg, rng)  # the draw only
+            points = np.zeros((0, 5), dtype=np.float32)
         lidar_aug = sample_lidar_aug(cfg, rng) if rng is not None else LidarAug()
         lidar_aug_m = lidar_aug.matrix()
-        points = transform_xyz(points, lidar_aug_m)
-        points = points[in_data_range(points[:, :3], self.range_lo, self.range_hi)]
-        if len(points) == 0:
-            raise DataError(
-                keyframe.lidar_path,
-                f"no LiDAR point of sample {keyframe.token} is left after the {cfg.close_radius} m close filter "
-                f"and the range filter {self.range_lo.tolist()} .. {self.range_hi.tolist()}",
-            )
+        point_rows = None
+        if self.loads_points:
+            points = transform_xyz(points, lidar_aug_m)
+            point_rows = np.flatnonzero(in_data_range(points[:, :3], self.range_lo, self.range_hi))
+            if len(point_rows) == 0:
+                raise DataError(
+                    keyframe.lidar_path,
+                    f"no LiDAR point of sample {keyframe.token} is left after the {cfg.close_radius} m close "
+                    f"filter and the range filter {self.range_lo.tolist()} .. {self.range_hi.tolist()}",
+                )
 
-        images, lidar2img, img_aug = [], [], []
-        for cam in keyframe.cameras:
-            aug = sample_image_aug(cfg, (cam.width, cam.height), rng)
-            img = load_augmented_image(cam.path, aug, draft=cfg.jpeg_draft)
-            images.append(normalize_image(img, cfg.mean, cfg.std))
-            img_aug.append(aug.matrix())
-            lidar2img.append(fold_lidar2img(cam.lidar2img, aug.matrix(), lidar_aug_m))
+        augs = [sample_image_aug(cfg, (cam.width, cam.height), rng) for cam in keyframe.cameras]
+        h, w = cfg.image_size
+        images, lidar2img, img_aug = torch.zeros((0, 3, h, w)), np.zeros((0, 4, 4)), np.zeros((0, 4, 4))
+        if self.loads_images:
+            images = normalize_images(
+                [load_augmented_image(cam.path, aug, draft=cfg.jpeg_draft) for cam, aug in zip(keyframe.cameras, augs)],
+                cfg.mean, cfg.std,
+            )
+            img_aug = np.stack([aug.matrix() for aug in augs])
+            lidar2img = np.stack([fold_lidar2img(cam.lidar2img, m, lidar_aug_m)
+                                  for cam, m in zip(keyframe.cameras, img_aug)])
 
         boxes, labels = box_array(keyframe)
         if cfg.filter_boxes:
@@ -209,14 +261,17 @@ class PretrainDataset(torch.utils.data.Dataset):
             keep = in_data_range(boxes[:, :2], lo, hi)
             boxes, labels = boxes[keep], labels[keep]
 
-        if rng is not None and cfg.shuffle_points:
-            points = points[rng.permutation(len(points))]
+        if point_rows is not None:
+            if rng is not None and cfg.shuffle_points:
+                point_rows = point_rows[rng.permutation(len(point_rows))]
+            points = np.take(points, point_rows, axis=0)  # range filter and shuffle in one gather (take: ~10x
+            # faster than points[rows] for (P, 5) rows, same values)
 
         return Sample(
             points=torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)),
-            images=torch.stack(images),
-            lidar2img=torch.from_numpy(np.stack(lidar2img)).float(),
-            img_aug=torch.from_numpy(np.stack(img_aug)).float(),
+            images=images,
+            lidar2img=torch.from_numpy(lidar2img).float(),
+            img_aug=torch.from_numpy(img_aug).float(),
             lidar_aug=torch.from_numpy(lidar_aug_m).float(),
             boxes=torch.from_numpy(boxes).float(),
             labels=torch.from_numpy(labels),

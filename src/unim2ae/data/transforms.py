@@ -189,6 +189,26 @@ def normalize_image(img, mean: tuple[float, ...], std: tuple[float, ...]) -> tor
     return a.sub_(m).div_(s)
 
 
+def normalize_images(imgs, mean: tuple[float, ...], std: tuple[float, ...]) -> torch.Tensor:
+    """RGB ``PIL.Image`` s of one size -> ``(N, 3, H, W)`` fp32; the same values as stacking
+    :func:`normalize_image` of each (the same elementwise ops), written once into one tensor.
+
+    Raises:
+        ValueError: no images, or images of different sizes.
+    """
+    if not imgs:
+        raise ValueError("normalize_images: no images")
+    w, h = imgs[0].size
+    if any(im.size != (w, h) for im in imgs):
+        raise ValueError(f"normalize_images: images of different sizes {[im.size for im in imgs]}")
+    out = torch.empty((len(imgs), 3, h, w), dtype=torch.float32)
+    for i, im in enumerate(imgs):
+        out[i].copy_(torch.from_numpy(np.asarray(im, dtype=np.uint8).copy()).permute(2, 0, 1))
+    m = torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1)
+    s = torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1)
+    return out.div_(255.0).sub_(m).div_(s)
+
+
 # ---- LiDAR ---------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class LidarAug:
@@ -217,7 +237,12 @@ def transform_xyz(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
     """Apply a ``(4, 4)`` affine map to the xyz columns of ``points (P, F)``; other columns kept."""
     out = points.copy()
     m = np.asarray(matrix, dtype=np.float64)
-    out[:, :3] = (points[:, :3].astype(np.float64) @ m[:3, :3].T + m[:3, 3]).astype(points.dtype)
+    # computed as (R @ xyz^T + t)^T in float64 on a contiguous (3, P) copy: the same products and sums
+    # per point as xyz @ R^T + t, without numpy's per-row inner loops over the 3 columns (~10x faster)
+    xyz_t = np.ascontiguousarray(points[:, :3].T, dtype=np.float64)  # (3, P)
+    moved = m[:3, :3] @ xyz_t
+    moved += m[:3, 3:4]
+    out[:, :3] = moved.T  # cast to the points' dtype on assignment
     return out
 
 
