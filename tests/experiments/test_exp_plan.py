@@ -48,3 +48,22 @@ def test_budget_folder_refuses_another_budget(tmp_path):
 
 def test_run_state_of_an_empty_folder_is_new(tmp_path):
     assert run_state(tmp_path / "nothing") == "new"
+
+
+def test_eval_config_caps_every_class_range(tmp_path):
+    import json
+
+    from unim2ae.experiments.tasks import TASKS, Source
+
+    task = TASKS["detection"]
+    path = task.write_eval_config(tmp_path / "eval.json", 25.0)
+    ranges = json.loads(open(path).read())["class_range"]
+    assert len(ranges) == 10 and all(v == 25.0 for v in ranges.values())  # devkit: 30 .. 50 m, all above 25
+    from nuscenes.eval.common.config import config_factory
+
+    assert task.write_eval_config(tmp_path / "wide.json", 1000.0) and json.loads(
+        (tmp_path / "wide.json").read_text())["class_range"] == config_factory("detection_cvpr_2019").serialize()[
+        "class_range"]  # a cap above every range changes nothing
+    args = task.evaluate_args(tmp_path, Source("D", "v1.0-mini", split="val"), tmp_path / "e", path)
+    assert args[args.index("--config") + 1] == path
+    assert "--config" not in task.evaluate_args(tmp_path, Source("D", "v1.0-mini", split="val"), tmp_path / "e")

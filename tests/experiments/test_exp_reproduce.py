@@ -51,6 +51,19 @@ def test_smoke_reports_every_table_from_complete_rows(smoke):
         assert int(r["pretrain_steps"]) == (0 if r["variant"] == "scratch" else 1)
     # the claims are computed (one seed: never a verdict)
     assert "not enough seeds" in text and "holds," not in text
+    # the frozen probe: the random encoder and every pre-training with a LiDAR encoder, both probe kinds
+    assert "Frozen probe" in text and "> random encoder (linear probe, held-out IoU): not enough seeds" in text
+    from unim2ae.experiments.probe import read_results
+    from unim2ae.experiments.variants import variant
+
+    probed = {p.stem for p in (smoke / "probe").glob("*.json")}
+    assert "scratch" in probed and "camera_only" not in probed
+    assert probed == {"scratch"} | {v.name for v in map(variant, {r["variant"] for r in rows}) if v.pretrained
+                                     and v.has_lidar}
+    for name in probed:
+        res = read_results(smoke / "probe" / f"{name}.json")
+        assert {(r.probe, r.seed) for r in res} == {("linear", 0), ("conv", 0)}
+        assert all(0.0 <= r.val_iou <= 100.0 for r in res)
 
 
 @pytest.mark.slow

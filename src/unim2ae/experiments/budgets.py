@@ -16,6 +16,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from unim2ae.experiments.probe import ProbeConfig
+
 SMALL_PRETRAIN_OVERRIDES: tuple[str, ...] = ("model.lidar.encoder_blocks=2",)
 SMALL_FINETUNE_OVERRIDES: tuple[str, ...] = ("model.lidar.encoder_blocks=2",)
 
@@ -45,6 +47,11 @@ class Budget:
         world: the synthetic world written under ``OUT/data`` when ``--data`` is not given; None = nuScenes.
         default_tables: the tables run when ``--only`` is not given.
         torchrun: the launcher prefix of the training commands (``full``); ``""`` = in this process.
+        eval_class_range: detection is evaluated with the devkit's ``detection_cvpr_2019`` config, every class range
+            capped at this radius in metres (``0`` = the config as it is: 50 m for cars ... 30 m for cones). A
+            detector that sees +-25.6 m cannot find the boxes beyond it, and counting them only caps its recall.
+        probe: the frozen probe (:mod:`.probe`) of every pre-trained encoder and of a random one (``None``: none;
+            in-process budgets only).
     """
 
     name: str
@@ -65,6 +72,8 @@ class Budget:
     val_split: str = ""
     torchrun: str = ""
     gt_database: bool = False
+    eval_class_range: float = 0.0
+    probe: ProbeConfig | None = None
     notes: tuple[str, ...] = field(default_factory=tuple)
 
     @property
@@ -81,7 +90,7 @@ BUDGETS: dict[str, Budget] = {
     "smoke": Budget(
         name="smoke", preset="tiny", base_preset="tiny", pretrain_steps=1, finetune_steps=1, batch_size=1, seeds=1,
         fractions=(0.2, 1.0), world=SMOKE_WORLD, default_tables=ALL_TABLES,
-        finetune_overrides=("train.ckpt_interval=1",),
+        finetune_overrides=("train.ckpt_interval=1",), probe=ProbeConfig(steps=3, batch=2),
         notes=("machinery only: one step per run, numbers are meaningless",),
     ),
     "cpu": Budget(

@@ -62,8 +62,12 @@ def paired_differences(claim: Claim, rows: Iterable[Mapping[str, object]], task:
 
 def judge(claim: Claim, rows: Iterable[Mapping[str, object]], task: str) -> Verdict:
     """The verdict on ``claim`` from ``results.csv`` rows (dicts with task, variant, fraction, seed, metrics)."""
-    diffs = paired_differences(claim, list(rows), task)
-    n, unit = len(diffs), claim.metric
+    return judge_differences(claim, paired_differences(claim, list(rows), task), claim.metric)
+
+
+def judge_differences(claim, diffs: tuple[float, ...], unit: str) -> Verdict:
+    """The rule of this module on per-seed differences ``diffs`` (``unit`` names them in the text)."""
+    n = len(diffs)
     if n == 0:
         return Verdict(claim, "not run", (), math.nan, math.nan, "not run (no paired results)")
     mean = sum(diffs) / n

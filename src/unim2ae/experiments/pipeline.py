@@ -11,6 +11,7 @@ from unim2ae.experiments.budgets import budget as get_budget
 from unim2ae.experiments.report import write_report, write_results
 from unim2ae.experiments.runner import ReproduceError, Reproduction, check_budget_folder, make_plan, training_records
 from unim2ae.experiments.tables import table as get_table
+from unim2ae.experiments.variants import variant
 from unim2ae.experiments.world import sources
 
 
@@ -50,6 +51,10 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
         f"{len(plan.finetune)} fine-tunings")
     rep = Reproduction(budget, out, train, val, gt_database=gt_database, log=log)
     rows = rep.run(plan)
+    probes = []
+    if budget.probe is not None and budget.in_process:
+        for name in ("scratch", *(v for v in plan.pretrain if variant(v).has_lidar)):
+            probes += rep.ensure_probe(name, seeds)
     pending += rep.commands
     if pending:
         (out / "commands.sh").write_text("#!/bin/sh\nset -e\n" + "\n".join(pending) + "\n")
@@ -67,7 +72,8 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
     data_text = (f"synthetic world: train {train.root}, held-out val {val.root} ({len(val.scenes)} scenes)"
                  if budget.world else f"nuScenes {train.root} ({train.version}): {train.split} -> {val.split}")
     report = write_report(out, budget, plan.tables, [r for r in merged if r["run"] in mine], data=data_text,
-                          seeds=seeds, wall_s=time.perf_counter() - start, curves=curves, pending=pending)
+                          seeds=seeds, wall_s=time.perf_counter() - start, curves=curves, pending=pending,
+                          probes=probes)
     log(f"reproduce: wrote {out / 'results.csv'} and {report}")
     return Outcome(tuple(rep.actions), tuple(rows), report, tuple(pending))
 

@@ -9,7 +9,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from unim2ae.experiments.budgets import Budget
-from unim2ae.experiments.claims import judge
+from unim2ae.experiments.claims import judge, judge_differences
 from unim2ae.experiments.tables import Row, Table
 from unim2ae.experiments.variants import variant
 
@@ -100,6 +100,36 @@ def claim_lines(table: Table, rows: Sequence[dict]) -> list[str]:
     return [f"- {judge(c, rows, table.task).line}" for c in table.claims]
 
 
+def render_probes(probes: Sequence, budget: Budget) -> str:
+    """The frozen-probe table: held-out occupancy IoU per encoder and probe (mean ± std over probe seeds)."""
+    from unim2ae.experiments.probe import PROBES
+
+    names = list(dict.fromkeys(p.variant for p in probes))
+    cfg = budget.probe
+    lines = ["### Frozen probe: BEV object occupancy from the frozen LiDAR encoder", "",
+             f"The detector's LiDAR encoder, frozen; a probe trained for {cfg.steps} Adam steps (lr {cfg.lr}) on the "
+             "training keyframes predicts which BEV cells lie inside a GT box (any class); IoU (%) of the cells with "
+             f"probability > {cfg.threshold} on the held-out keyframes (training-set IoU in brackets). Seeds are the "
+             "probe's initialisation; the random encoder is the detector's initialisation at seed 0.", "",
+             "| encoder | " + " | ".join(f"{k} probe" for k in PROBES) + " | seeds |",
+             "|---|" + "---|" * len(PROBES) + "---|"]
+    for name in names:
+        cells = []
+        for k in PROBES:
+            sel = [p for p in probes if p.variant == name and p.probe == k]
+            cells.append(f"{_cell([p.val_iou for p in sel])} ({mean_std([p.train_iou for p in sel])[0]:.1f})")
+        seeds = len({p.seed for p in probes if p.variant == name})
+        lines.append(f"| {variant(name).label} | " + " | ".join(cells) + f" | {seeds} |")
+    for name in (n for n in names if n != "scratch" and "scratch" in names):
+        for k in PROBES:
+            ours = {p.seed: p.val_iou for p in probes if p.variant == name and p.probe == k}
+            rand = {p.seed: p.val_iou for p in probes if p.variant == "scratch" and p.probe == k}
+            diffs = tuple(ours[s] - rand[s] for s in sorted(set(ours) & set(rand)))
+            text = f"{variant(name).label} > random encoder ({k} probe, held-out IoU)"
+            lines.append(f"- {text}: {judge_differences(None, diffs, 'IoU').detail}")
+    return "\n".join(lines)
+
+
 # ------------------------------------------------------------------------------------------- plots
 def plot_data_efficiency(table: Table, rows: Sequence[dict], budget: Budget, path: Path) -> bool:
     """mAP and NDS against the label fraction, per variant (mean ± std over seeds), the paper's dashed."""
@@ -165,7 +195,7 @@ def plot_curves(runs: dict[str, list[dict]], path: Path, title: str) -> bool:
 # ------------------------------------------------------------------------------------------- report.md
 def write_report(out: Path, budget: Budget, tables: Sequence[Table], rows: Sequence[dict], *, data: str,
                  seeds: int, wall_s: float, curves: dict[str, dict[str, list[dict]]],
-                 pending: Sequence[str] = ()) -> Path:
+                 pending: Sequence[str] = (), probes: Sequence = ()) -> Path:
     """``OUT/report.md`` with its PNGs; ``curves``: table or ``pretrain`` -> run -> step records."""
     out = Path(out)
     train_s = sum(float(r.get("finetune_s", 0) or 0) for r in rows)
@@ -195,6 +225,8 @@ def write_report(out: Path, budget: Budget, tables: Sequence[Table], rows: Seque
         png = out / f"curves_{t.name}.png"
         if plot_curves(curves.get(t.name, {}), png, f"fine-tuning loss, {t.name}"):
             lines += [f"![training curves, {t.name}]({png.name})", ""]
+    if probes:
+        lines += [render_probes(probes, budget), ""]
     png = out / "curves_pretrain.png"
     if plot_curves(curves.get("pretrain", {}), png, "pre-training loss"):
         lines += ["### Pre-training", "", f"![pre-training curves]({png.name})", ""]

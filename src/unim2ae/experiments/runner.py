@@ -17,6 +17,7 @@ grid with more seeds or tables reuses the runs it shares with a smaller one.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable, Sequence
@@ -184,6 +185,13 @@ class Reproduction:
         return export
 
     # -- fine-tuning and evaluation
+    def eval_config(self, task) -> str:
+        """The devkit config of this budget's evaluations (``""``: the default; else written under ``OUT``)."""
+        if self.budget.eval_class_range <= 0:
+            return ""
+        path = self.out / f"{task.name}_eval_config.json"
+        return task.write_eval_config(path, self.budget.eval_class_range)
+
     def finetune_dir(self, job: FinetuneJob) -> Path:
         return self.out / job.rel_dir
 
@@ -199,19 +207,52 @@ class Reproduction:
         state = self._train("finetune", run, new, self._length(b.finetune_steps, b.finetune_epochs), b.finetune_steps)
         eval_dir = run / "eval"
         if state != "complete" and not b.in_process:  # the commands go on to evaluate the run they train
-            argv = ["evaluate", *task.evaluate_args(run, self.val, eval_dir)]
+            argv = ["evaluate", *task.evaluate_args(run, self.val, eval_dir, self.eval_config(task))]
             self.commands.append(f"python -m unim2ae {' '.join(argv)}")
             return None
         step = checkpoint_step(run)
         if step is None or run_state(run, b.finetune_steps) != "complete":
             return None
         if not eval_is_fresh(run, eval_dir):
-            argv = ["evaluate", *task.evaluate_args(run, self.val, eval_dir)]
+            argv = ["evaluate", *task.evaluate_args(run, self.val, eval_dir, self.eval_config(task))]
             if not b.in_process:
                 self.commands.append(f"python -m unim2ae {' '.join(argv)}")
                 return None
             self._main(argv, f"evaluate {run}")
         return task.read_metrics(eval_dir)
+
+    # -- the frozen probe
+    def probe_path(self, name: str) -> Path:
+        return self.out / "probe" / f"{name}.json"
+
+    def ensure_probe(self, name: str, seeds: int):
+        """The frozen-probe results of variant ``name`` (its export, or a random encoder for ``scratch``);
+        recomputed only when missing, older than the export, or with fewer seeds."""
+        from unim2ae.downstream.init import load_pretrained
+        from unim2ae.downstream.run_config import build_dataset, build_model, resolve
+        from unim2ae.experiments import probe
+        from unim2ae.train.run_config import DataSource
+
+        b, v, path = self.budget, variant(name), self.probe_path(name)
+        export = self.export_path(name) if v.pretrained else None
+        if path.is_file() and (export is None or path.stat().st_mtime >= export.stat().st_mtime):
+            results = probe.read_results(path)
+            if len({r.seed for r in results}) >= seeds:
+                self.actions.append((str(path.relative_to(self.out)), "complete"))
+                return [r for r in results if r.seed < seeds]
+        self.actions.append((str(path.relative_to(self.out)), "new"))
+        overrides = [f"--{o}" for o in b.finetune_overrides if o.startswith("model.")]
+        cfg = resolve(b.base_preset, DataSource(self.train.root, self.train.version, self.train.split),
+                      modalities="lidar", overrides=overrides)
+        detector = build_model(cfg)  # seeded by train.seed: the same random encoder for every scratch probe
+        if export is not None:
+            load_pretrained(detector, export)
+        val_cfg = dataclasses.replace(cfg, source=DataSource(self.val.root, self.val.version, self.val.split))
+        self.log(f"reproduce: frozen probe of {name} ({'export ' + str(export) if export else 'random encoder'})")
+        results = probe.run_probes(detector, build_dataset(cfg, train=False), build_dataset(val_cfg, train=False),
+                                   name, seeds, b.probe)
+        probe.write_results(path, results, str(export) if export else "random init")
+        return results
 
     # -- the whole plan
     def run(self, plan: Plan) -> list[dict]:

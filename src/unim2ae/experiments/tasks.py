@@ -56,9 +56,20 @@ class DetectionLidar:
             args += ["--gt-database", gt_database]
         return args
 
-    def evaluate_args(self, run_dir: Path, val: Source, out: Path) -> list[str]:
+    def evaluate_args(self, run_dir: Path, val: Source, out: Path, eval_config: str = "") -> list[str]:
+        """Arguments of ``unim2ae evaluate``; ``eval_config`` a devkit config JSON (``""``: the default one)."""
         return ["--checkpoint", str(run_dir), "--data", val.root, "--version", val.version,
-                *val.selection_args(), "--out", str(out)]
+                *val.selection_args(), "--out", str(out), *(["--config", eval_config] if eval_config else [])]
+
+    def write_eval_config(self, path: Path, class_range: float) -> str:
+        """A devkit detection config (``detection_cvpr_2019``) with every class range capped at ``class_range`` m,
+        written to ``path``; its path."""
+        from nuscenes.eval.common.config import config_factory
+
+        cfg = config_factory("detection_cvpr_2019").serialize()
+        cfg["class_range"] = {k: min(float(v), class_range) for k, v in cfg["class_range"].items()}
+        Path(path).write_text(json.dumps(cfg, indent=1) + "\n")
+        return str(path)
 
     def read_metrics(self, eval_dir: Path) -> dict[str, float]:
         """The devkit's ``metrics_summary.json`` as the paper's columns (x 100)."""

@@ -1,0 +1,73 @@
+"""The frozen probe: box footprints on the BEV grid, the pooled IoU, and a probe that can learn."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from shapely.geometry import Point, Polygon
+
+from unim2ae.experiments.probe import ProbeConfig, box_occupancy, iou, train_probe
+from unim2ae.geometry.voxel_grid import VoxelGrid
+
+GRID = VoxelGrid(point_cloud_range=(-8.0, -8.0, -5.0, 8.0, 8.0, 3.0), voxel_size=(0.5, 0.5, 8.0))
+
+
+def _box(x, y, l, w, yaw):
+    return torch.tensor([[x, y, 0.0, l, w, 1.5, yaw, 0.0, 0.0]])
+
+
+def test_probe_axis_aligned_box_covers_the_expected_cells():
+    occ = box_occupancy(_box(2.0, -3.0, 4.0, 2.0, 0.0), GRID)  # x in [0, 4], y in [-4, -2]
+    assert occ.shape == (32, 32)  # x-major [X, Y]
+    ix = torch.nonzero(occ)
+    xs = (ix[:, 0].float() + 0.5) * 0.5 - 8.0
+    ys = (ix[:, 1].float() + 0.5) * 0.5 - 8.0
+    assert xs.min() > 0 and xs.max() < 4 and ys.min() > -4 and ys.max() < -2
+    assert int(occ.sum()) == 8 * 4  # 4 m / 0.5 along x, 2 m / 0.5 along y
+
+
+@pytest.mark.parametrize("yaw", [0.3, math.pi / 2, -2.1])
+def test_probe_rotated_box_matches_shapely(yaw):
+    x, y, l, w = 1.3, 2.2, 5.0, 1.8
+    occ = box_occupancy(_box(x, y, l, w, yaw), GRID).numpy()
+    c, s = math.cos(yaw), math.sin(yaw)
+    corners = [(x + c * a - s * b, y + s * a + c * b) for a, b in ((l / 2, w / 2), (-l / 2, w / 2),
+                                                                  (-l / 2, -w / 2), (l / 2, -w / 2))]
+    poly = Polygon(corners)
+    want = np.zeros_like(occ)
+    for i in range(32):
+        for j in range(32):
+            want[i, j] = poly.contains(Point((i + 0.5) * 0.5 - 8.0, (j + 0.5) * 0.5 - 8.0))
+    assert (occ == want).mean() > 0.99 and abs(int(occ.sum()) - int(want.sum())) <= 2  # boundary cells only
+
+
+def test_probe_occupancy_of_no_boxes_is_empty_and_runs_in_fp32_under_autocast():
+    assert not box_occupancy(torch.zeros(0, 9), GRID).any()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        a = box_occupancy(_box(0.1, 0.1, 3.0, 1.0, 0.7), GRID)
+    assert torch.equal(a, box_occupancy(_box(0.1, 0.1, 3.0, 1.0, 0.7), GRID))
+
+
+def test_probe_iou_is_pooled_over_keyframes():
+    t = torch.zeros(2, 4, 4, dtype=torch.bool)
+    t[0, :2] = True  # 8 cells
+    logits = torch.full((2, 4, 4), -5.0)
+    logits[0, :1] = 5.0  # 4 right
+    logits[1, :1] = 5.0  # 4 wrong
+    assert iou(logits, t) == pytest.approx(4 / 12)
+    assert math.isnan(iou(torch.full((1, 2, 2), -5.0), torch.zeros(1, 2, 2, dtype=torch.bool)))
+
+
+@pytest.mark.parametrize("kind", ["linear", "conv"])
+def test_probe_learns_a_target_the_features_carry(kind):
+    g = torch.Generator().manual_seed(0)
+    targets = torch.rand(8, 16, 16, generator=g) > 0.8
+    noise = torch.randn(8, 3, 16, 16, generator=g)
+    feats = torch.cat([targets[:, None].float() * 2 - 1, noise], 1)  # channel 0 says it, channels 1-3 do not
+    cfg = ProbeConfig(steps=150, lr=1e-2, batch=4, hidden=8)
+    probe = train_probe(kind, feats[:5], targets[:5], cfg, seed=0)
+    blind = train_probe(kind, noise[:5], targets[:5], cfg, seed=0)
+    with torch.no_grad():  # held-out keyframes 5..7
+        assert iou(probe(feats[5:])[:, 0], targets[5:]) > 0.95
+        assert iou(blind(noise[5:])[:, 0], targets[5:]) < 0.4  # noise carries nothing that generalises
