@@ -1,6 +1,6 @@
 """Runs never lose work, through the CLI: a non-empty ``--out`` is refused (``--overwrite`` replaces the run
 files), zero or negative lengths are errors, and a damaged checkpoint is a CheckpointError (exit 4) naming the file
-for export and evaluate, never a result. Everything here is refused before any training step."""
+for export, evaluate and visualize, never a result. Everything here is refused before any training step."""
 
 from __future__ import annotations
 
@@ -93,4 +93,6 @@ def test_a_damaged_checkpoint_is_refused_by_export_and_evaluate(tiny_run, tmp_pa
     assert f"{weights}: damaged (sha256" in err and not out.exists()
     assert main(["evaluate", "--checkpoint", str(run), "--data", str(tmp_path), "--split", "mini_val",
                  "--out", str(tmp_path / "eval")]) == EXIT_CHECKPOINT
+    assert f"{weights}: damaged" in capsys.readouterr().err
+    assert main(["visualize", "--checkpoint", str(run), "--out", str(tmp_path / "viz")]) == EXIT_CHECKPOINT
     assert f"{weights}: damaged" in capsys.readouterr().err

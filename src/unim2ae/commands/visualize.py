@@ -163,7 +163,7 @@ def run_detection(args, ck) -> int:
     from unim2ae.config import ConfigError
     from unim2ae.data.errors import DataError
     from unim2ae.downstream import run_config as frc
-    from unim2ae.train.checkpoint import CheckpointError, load_weights
+    from unim2ae.train.checkpoint import load_weights
 
     try:
         cfg = frc.loads(ck.config_yaml, f"{ck.path}/config.yaml")
@@ -173,7 +173,7 @@ def run_detection(args, ck) -> int:
         dataset = frc.build_dataset(cfg, train=False)
         model = frc.build_model(cfg)
         load_weights(model, ck.weights, ck.path)
-    except (ConfigError, CheckpointError, DataError, KeyError, ValueError) as e:
+    except (ConfigError, DataError, KeyError, ValueError) as e:
         print(f"visualize: {e}")
         return 2
     model.eval()
@@ -192,7 +192,7 @@ def run_segmentation(args, ck) -> int:
     from unim2ae.config import ConfigError
     from unim2ae.data.errors import DataError
     from unim2ae.downstream import run_config as frc
-    from unim2ae.train.checkpoint import CheckpointError, load_weights
+    from unim2ae.train.checkpoint import load_weights
 
     try:
         cfg = frc.loads_any(ck.config_yaml, f"{ck.path}/config.yaml")
@@ -201,7 +201,7 @@ def run_segmentation(args, ck) -> int:
         dataset = frc.build_segmentation_dataset(cfg, train=False)
         model = frc.build_segmenter(cfg)
         load_weights(model, ck.weights, ck.path)
-    except (ConfigError, CheckpointError, DataError, KeyError, ValueError) as e:
+    except (ConfigError, DataError, KeyError, ValueError) as e:
         print(f"visualize: {e}")
         return 2
     model.eval()
@@ -239,7 +239,7 @@ def run(args) -> int:
     from unim2ae.config import ConfigError
     from unim2ae.data.errors import DataError
     from unim2ae.train import run_config as rc
-    from unim2ae.train.checkpoint import CheckpointError, load_checkpoint, load_weights
+    from unim2ae.train.checkpoint import load_checkpoint, load_weights
 
     try:
         ck = load_checkpoint(args.checkpoint, with_state=False)
@@ -254,7 +254,7 @@ def run(args) -> int:
         dataset = rc.build_dataset(cfg, train=False)
         model = rc.build_model(cfg)
         load_weights(model, ck.weights, ck.path)
-    except (ConfigError, CheckpointError, DataError, KeyError, ValueError, yaml.YAMLError) as e:
+    except (ConfigError, DataError, KeyError, ValueError, yaml.YAMLError) as e:
         print(f"visualize: {e}")
         return 2
     model.eval()

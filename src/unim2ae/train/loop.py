@@ -352,8 +352,13 @@ def compile_or_eager(net: nn.Module) -> nn.Module:
     """``torch.compile(net)`` when a compiler works in this environment, else ``net`` with one warning.
 
     ``torch.compile`` is lazy: a missing C compiler or an unsupported platform shows only at the
-    first call, so a two-element function is compiled and run here first."""
+    first call, so a two-element function is compiled and run here first. Random ops inside compiled
+    graphs draw from the eager generators (inductor ``fallback_random``), so masks and dropout are
+    the eager run's and the saved RNG states still replay on resume."""
     try:
+        import torch._inductor.config as inductor_config
+
+        inductor_config.fallback_random = True
         probe = torch.compile(lambda x: x * 2.0 + 1.0, dynamic=False)
         if not torch.equal(probe(torch.ones(2)), torch.full((2,), 3.0)):
             raise RuntimeError("the compiled probe computed a wrong result")
