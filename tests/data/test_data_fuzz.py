@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import VERSION, read_world_tables, world_with_tables
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
+from table_worlds import VERSION, read_world_tables, world_with_tables
 
 from unim2ae.data.errors import DataError, TableError
 from unim2ae.data.loading import decode, load_points, open_image

@@ -8,7 +8,7 @@ import logging
 from pathlib import Path
 
 import pytest
-from conftest import VERSION, read_world_tables, world_with_tables
+from table_worlds import VERSION, read_world_tables, world_with_tables
 
 from unim2ae.cli import main
 from unim2ae.data.errors import DataError, TableError
