@@ -3,8 +3,9 @@
 The key is a SHA-256 over the name and bytes of every ``*.json`` of the version folder (plus the
 version name, ``max_sweeps`` and the cache format), so any edit of a table rebuilds the index, even
 one that keeps the file's size and mtime (``cp -p``, ``rsync -a``); the same tables elsewhere (a
-moved or copied dataroot) reuse it. Hashing reads every table once (trainval: ~1.4 GB of JSON, a
-second or two); nothing is trusted from file sizes or times.
+moved or copied dataroot) reuse it. Hashing reads every table once per build (measured 580 MB/s on
+this project's CPU machine: ~2.5 s for trainval's ~1.4 GB of JSON); nothing is trusted from file
+sizes or times.
 
 Location (:func:`default_cache_dir`): ``$UNIM2AE_CACHE_DIR`` when set, else
 ``$XDG_CACHE_HOME/unim2ae``, else ``~/.cache/unim2ae``: never inside the dataroot unless asked.
