@@ -132,3 +132,12 @@ def test_bad_shapes_are_rejected():
         deform_attn(value, shapes, starts, loc[..., :1].expand(*loc.shape[:-1], 3), attn)
     with pytest.raises(ValueError, match="impl"):
         deform_attn(value, shapes, starts, loc, attn, impl="cuda")
+
+
+def test_chunk_budget_follows_the_device():
+    from unim2ae.ops.deform_attn import ACCELERATOR_CHUNK_BYTES, DEFAULT_CHUNK_BYTES, default_chunk_bytes
+
+    assert default_chunk_bytes("cpu") == DEFAULT_CHUNK_BYTES == 32 * 2**20
+    # any accelerator index: the type decides (cuda:1 is a CUDA device too)
+    assert default_chunk_bytes("cuda:1") == default_chunk_bytes(torch.device("cuda")) == ACCELERATOR_CHUNK_BYTES
+    assert ACCELERATOR_CHUNK_BYTES > 32 * DEFAULT_CHUNK_BYTES

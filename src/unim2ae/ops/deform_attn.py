@@ -20,10 +20,16 @@ Two implementations, same signature, selected by ``impl`` in :func:`deform_attn`
 - ``"gather"``: explicit gather of the ``2**d`` corner rows (``2**(d-1)`` when an axis has size 1, e.g. a
   ``Z = 1`` volume) of a head-major flattened value tensor, weighted by (attention x interpolation
   weight) and reduced by ``embedding_bag`` (a fused gather + weighted sum); a custom autograd Function
-  with its own backward (``index_add`` into the value gradient, the fused per-sample-weight gradient
-  of ``embedding_bag`` for the corner dot products, separable weights for the location gradient),
-  processed in query chunks of at most ``chunk_bytes`` working set. Nothing ``[B*H, Dh, Q, K]``-
-  sized is kept, so memory stays flat in ``Q`` (about 1/3 of the official layer at the MMIM size).
+  with its own backward (``index_add`` into the value gradient; the attention and location gradients
+  from ``1 + d`` more ``embedding_bag`` sums per sample, with the interpolation weights and their
+  separable derivatives, dotted with the output gradient), processed in query chunks of at most
+  ``chunk_bytes`` working set (:func:`default_chunk_bytes`: 32 MiB on the CPU, 2 GiB on an accelerator).
+  Nothing ``[B*H, Dh, Q, K]``-sized is kept, so memory stays flat in ``Q`` (about 1/3 of the official
+  layer at the MMIM size).
+
+``impl="auto"`` (:func:`auto_impl`): ``"gather"`` on the CPU (measured, docs/performance.md);
+``"reference"`` (``grid_sample``, a native CUDA kernel) on any other device until
+``benchmarks/gpu_check.py`` measures the gather path there.
 """
 
 from __future__ import annotations
@@ -41,10 +47,19 @@ from unim2ae import debug
 from unim2ae.geometry.precision import full_precision
 
 Impl = Literal["auto", "reference", "gather"]
-# Working-set budget of one query chunk. The forward needs only corner indices and weights per query
-# (no Dh factor), so its chunks are ~Dh times larger; few large ops also suffer least from the
-# thread wake-up stalls of a loaded CPU. The backward's chunks are bounded by the scatter rows.
+# Working-set budget of one query chunk, per device type. CPU: 32 MiB, tuned on this 2-core machine (the
+# forward needs only corner indices and weights per query, no Dh factor, so its chunks are ~Dh times
+# larger; few large ops also suffer least from the thread wake-up stalls of a loaded CPU; the backward's
+# chunks are bounded by the scatter rows). An accelerator is launch-bound, not cache-bound: 2 GiB chunks
+# make the MMIM layer (160 k queries) one forward and a few backward chunks instead of ~60 and ~470.
 DEFAULT_CHUNK_BYTES = 32 * 2**20
+DEVICE_CHUNK_BYTES = {"cpu": DEFAULT_CHUNK_BYTES}
+ACCELERATOR_CHUNK_BYTES = 2 * 2**30
+
+
+def default_chunk_bytes(device: torch.device | str) -> int:
+    """The gather path's chunk budget on ``device`` (32 MiB on the CPU, 2 GiB on an accelerator)."""
+    return DEVICE_CHUNK_BYTES.get(torch.device(device).type, ACCELERATOR_CHUNK_BYTES)
 
 
 Shapes = tuple[tuple[int, ...], ...]
@@ -215,25 +230,35 @@ def _corner_terms(loc: torch.Tensor, shapes: torch.Tensor, starts: torch.Tensor,
     return _Corners(torch.cat(idx, 1), torch.cat(w, 1), axis_w, axis_dw)
 
 
-def _location_grad(corners: _Corners, g: torch.Tensor) -> torch.Tensor:
-    """``sum_c g_c * d w_c / d t_a`` for each axis ``a`` (``w_c = prod_e axis_w[e][c_e]``).
+def _sample_sums(corners: _Corners, flat_v: torch.Tensor, go: torch.Tensor, need_loc: bool) -> torch.Tensor:
+    """Per sample, ``<go[r], sum_c u_c value[idx_c]>`` for ``u = w`` (the interpolated sample: gives the
+    attention gradient) and, with ``need_loc``, ``u = d w / d t_a`` per axis (the location gradient).
 
-    Args: g ``(R, C*M)`` corner-major (gradient w.r.t. each corner's combined weight). Returns ``(R, M, d)``.
+    One ``embedding_bag`` (fused gather + weighted sum; the fast kernel of the forward) over bags of the
+    ``C`` corners of each sample and kind, then one small batched dot with ``go``: no per-corner dot
+    products (``(R, C*M)`` BLAS calls of ``Dh`` elements) and no ``(R, C*M, Dh)`` intermediate.
+
+    Args: flat_v ``(B*H*S, Dh)``; go ``(R, Dh)``. Returns ``(R, M, 1 + d)`` (``(R, M, 1)`` without loc).
     """
-    d = len(corners.axis_w)
     bits_list = corners.corner_bits
-    g = g.view(g.shape[0], len(bits_list), -1)
-    out = []
-    for a in range(d):
-        acc = 0
-        for k, bits in enumerate(bits_list):
-            t = g[:, k] * corners.axis_dw[a][bits[a]]
-            for e, c in enumerate(bits):
-                if e != a:
-                    t = t * corners.axis_w[e][c]
-            acc = acc + t
-        out.append(acc)
-    return torch.stack(out, -1)
+    C = len(bits_list)
+    R, M = corners.axis_w[0][0].shape
+    kinds = [corners.w.view(R, C, M)]
+    if need_loc:
+        for a in range(len(corners.axis_w)):
+            planes = []
+            for bits in bits_list:
+                t = corners.axis_dw[a][bits[a]]
+                for e, c in enumerate(bits):
+                    if e != a:
+                        t = t * corners.axis_w[e][c]
+                planes.append(t)
+            kinds.append(torch.stack(planes, 1))  # (R, C, M)
+    k = len(kinds)
+    weights = torch.stack(kinds, 1).permute(0, 3, 1, 2).reshape(R * M * k, C)  # bags (r, m, kind) of C corners
+    idx = corners.idx.view(R, C, M).permute(0, 2, 1)[:, :, None, :].expand(R, M, k, C).reshape(R * M * k, C)
+    sums = F.embedding_bag(idx, flat_v, per_sample_weights=weights, mode="sum")  # (R*M*k, Dh)
+    return torch.bmm(sums.view(R, M * k, -1), go[:, :, None]).view(R, M, k)
 
 
 def _single_cell_axes(shapes: Shapes) -> tuple[bool, ...]:
@@ -253,20 +278,6 @@ def _chunks(B: int, Q: int, per_query_bytes: int, chunk_bytes: int):
     for b in range(B):
         for q0 in range(0, Q, step):
             yield b, q0, min(Q, q0 + step)
-
-
-def _corner_dots(idx: torch.Tensor, flat_v: torch.Tensor, go: torch.Tensor) -> torch.Tensor:
-    """``<go[r], flat_v[idx[r, j]]>`` for every ``(r, j)`` without materialising the gathered rows.
-
-    This is exactly ``embedding_bag``'s per-sample-weight gradient (a fused kernel); called directly
-    so the bag sums are not recomputed. ``idx (R, J)``, ``go (R, Dh)`` -> ``(R, J)``.
-    """
-    R, J = idx.shape
-    flat_idx = idx.reshape(-1)
-    offsets = torch.arange(0, R * J, J, device=idx.device, dtype=idx.dtype)
-    offset2bag = torch.arange(R, device=idx.device, dtype=idx.dtype).repeat_interleave(J)
-    out = torch.ops.aten._embedding_bag_per_sample_weights_backward(go, flat_v, flat_idx, offsets, offset2bag, 0)
-    return out.view(R, J)
 
 
 class _GatherDeformAttn(torch.autograd.Function):
@@ -315,12 +326,11 @@ class _GatherDeformAttn(torch.autograd.Function):
                 wt = (cs.w.view(R, C, M) * a).view(R, C * M)
                 grad_flat.index_add_(0, cs.idx.view(-1), (wt[..., None] * go[:, None, :]).view(-1, Dh))
             if need_loc or need_attn:
-                gdot = _corner_dots(cs.idx, flat_v, go)  # (R, C*M): <grad_out, corner value>
+                sums = _sample_sums(cs, flat_v, go, need_loc)  # (R, M, 1 + d)
                 if need_attn:
-                    grad_attn[b, q0:q1] = (gdot * cs.w).view(R, C, M).sum(1).view(n, H, Lv, K)
+                    grad_attn[b, q0:q1] = sums[..., 0].reshape(n, H, Lv, K)
                 if need_loc:
-                    g = _location_grad(cs, gdot) * a.view(R, M, 1)  # (R, M, d)
-                    grad_loc[b, q0:q1] = g.view(n, H, Lv, K, d)
+                    grad_loc[b, q0:q1] = (sums[..., 1:] * a.view(R, M, 1)).view(n, H, Lv, K, d)
         grad_value = grad_flat.view(B, H, S, Dh).permute(0, 2, 1, 3) if need_v else None
         return grad_value, None, None, grad_loc, grad_attn, None, None
 
@@ -331,9 +341,12 @@ def deform_attn_gather(
     level_start: torch.Tensor,
     sampling_locations: torch.Tensor,
     attention_weights: torch.Tensor,
-    chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+    chunk_bytes: int | None = None,
 ) -> torch.Tensor:
-    """Fast path, same signature and result as :func:`deform_attn_reference` (see module doc)."""
+    """Fast path, same signature and result as :func:`deform_attn_reference` (see module doc).
+
+    ``chunk_bytes`` bounds one query chunk's working set; None = :func:`default_chunk_bytes` of the device.
+    """
     shapes = static_shapes(spatial_shapes)
     _check(value, shapes, level_start, sampling_locations, attention_weights)
     dtype = torch.promote_types(value.dtype, sampling_locations.dtype)
@@ -342,7 +355,7 @@ def deform_attn_gather(
         *level_tensors(shapes, value.device)[:2],  # made once per (shapes, device): no per-call copy
         sampling_locations.to(dtype).contiguous(),
         attention_weights.to(dtype).contiguous(),
-        int(chunk_bytes),
+        int(default_chunk_bytes(value.device) if chunk_bytes is None else chunk_bytes),
         shapes,
     )
 
