@@ -95,3 +95,17 @@ def test_interrupted_finetuning_is_resumed(smoke, tmp_path):
     from unim2ae.train.logging import read_metrics
 
     assert [r["step"] for r in read_metrics(run) if r.get("event") == "resume"] == [1]
+
+
+@pytest.mark.slow
+def test_run_stopped_before_its_first_checkpoint_is_restarted(smoke, tmp_path):
+    budget = dataclasses.replace(BUDGETS["smoke"], finetune_steps=1)
+    train, val = sources(budget, tmp_path, str(smoke / "data"), log=lambda _: None)
+    job = FinetuneJob("detection", "scratch", 1.0, 0)
+    rep = Reproduction(budget, tmp_path, train, val, log=lambda _: None)
+    run = rep.finetune_dir(job)
+    run.mkdir(parents=True)
+    (run / "config.yaml").write_text("task: detection\n")  # what a run killed before step 1 leaves
+    (run / "metrics.jsonl").write_text('{"event": "start"}\n')
+    assert rep.ensure_finetune(job) is not None and rep.actions == [(job.rel_dir, "new")]
+    assert checkpoint_step(run) == 1

@@ -143,8 +143,9 @@ class Reproduction:
             return state
         if state == "partial":
             argv = [kind, "--resume", str(run_dir), *length]
-        else:
-            argv = [kind, *new_args, "--out", str(run_dir), *length]
+        else:  # a folder left without any checkpoint (stopped before the first one) holds nothing to keep
+            fresh = run_dir.is_dir() and any(run_dir.iterdir())
+            argv = [kind, *new_args, "--out", str(run_dir), *(["--overwrite"] if fresh else []), *length]
         if not self.budget.in_process:
             self.commands.append(f"{self.budget.torchrun} {' '.join(argv)}")
             return state
