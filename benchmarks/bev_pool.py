@@ -22,7 +22,7 @@ import math
 from pathlib import Path
 
 import torch
-from timing import best_time
+from timing import add_device_args, best_time, is_cuda, peak_mib, reset_peak, sync
 
 from unim2ae.downstream.camera.bev_pool import DROPPED, bev_pool_fast, bev_pool_reference, frustum_cells, lift_splat
 from unim2ae.downstream.camera.frustum import frustum, frustum_to_lidar, num_depth_bins
@@ -60,12 +60,12 @@ def per_point_loop(feats: torch.Tensor, cells: torch.Tensor, grid: VoxelGrid, li
     C = feats.shape[-1]
     out = torch.zeros(grid.num_cells, C, device=feats.device)
     f, c = feats.reshape(-1, C)[:limit], cells.reshape(-1)[:limit].tolist()
+    sync(feats.device)
     t = time.perf_counter()
     for p, cell in enumerate(c):
         if cell != DROPPED:
             out[cell] += f[p]
-    if feats.is_cuda:
-        torch.cuda.synchronize()
+    sync(feats.device)
     return (time.perf_counter() - t) / len(c)
 
 
@@ -78,13 +78,10 @@ def _rss_mb(field: str) -> float:
 
 def peak_mb(fn, device: str) -> float:
     """Peak memory of one call above what was held before it (MB)."""
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-        torch.cuda.reset_peak_memory_stats()
-        base = torch.cuda.memory_allocated()
+    if is_cuda(device):
+        base = reset_peak(device)
         fn()
-        torch.cuda.synchronize()
-        return (torch.cuda.max_memory_allocated() - base) / 2**20
+        return peak_mib(device, base)
     try:
         Path("/proc/self/clear_refs").write_text("5")  # reset VmHWM to the current RSS
     except OSError:
@@ -105,7 +102,7 @@ def run(name: str, fn, args) -> tuple[float, float]:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--device", default="cpu")
+    add_device_args(p, default="cpu")  # --amp: pooling accumulates in fp32 (accepted for uniformity)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--loop-points", type=int, default=20000, help="points timed in the per-point loop")
     p.add_argument("--paper", action="store_true", help="also the official size (fused vs materialised)")

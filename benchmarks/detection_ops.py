@@ -16,7 +16,7 @@ import math
 import numpy as np
 import torch
 from shapely.geometry import Polygon
-from timing import best_time
+from timing import add_device_args, best_time
 
 from unim2ae.downstream.detection.assigner import hungarian_assign
 from unim2ae.downstream.detection.box_coder import BoxCoder
@@ -86,7 +86,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--dense", action="store_true", help="also time the all-pairs-overlap worst case")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
-    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    add_device_args(ap)  # --amp accepted for uniformity: IoU and assignment run in fp32
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(f"device: {args.device}; threads {torch.get_num_threads()}; {args.queries} queries x {args.gt} GT")

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from pretrain_step import DEFAULT_ROOT, RssPeak
+from timing import add_device_args, autocast, is_cuda, peak_mib, reset_peak, timed
 
 from unim2ae.data.batch import collate
 from unim2ae.data.detection.dataset import DetectionDataset
@@ -86,7 +87,7 @@ def bench_rasters(root: Path, samples: int) -> None:
     print(f"raster_cached_ms_per_sample: {cached_ms:.3f}")
 
 
-def bench_step(preset: str, modalities: str, fuser: str, root: Path, device: str) -> None:
+def bench_step(preset: str, modalities: str, fuser: str, root: Path, device: str, amp: str = "off") -> None:
     run = segmentation_run_preset(preset, modalities, fuser)
     cfg = run.model
     data = dataclasses.replace(run.data, gt_paste_stop_epoch=-1, load_images=True)
@@ -100,23 +101,19 @@ def bench_step(preset: str, modalities: str, fuser: str, root: Path, device: str
 
     def one_step():
         opt.zero_grad(set_to_none=True)
-        out = model(batch, masks=masks)
+        with autocast(device, amp):
+            out = model(batch, masks=masks)
         out.loss.backward()
         if t.clip_grad_norm > 0:
             torch.nn.utils.clip_grad_norm_(model.parameters(), t.clip_grad_norm)
         opt.step()
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
 
     one_step()  # warm-up: optimizer state, allocator, lazy kernels
-    rss = RssPeak() if device == "cpu" and os.path.exists("/proc/self/statm") else None
-    if device.startswith("cuda"):
-        torch.cuda.reset_peak_memory_stats()
+    rss = RssPeak() if not is_cuda(device) and os.path.exists("/proc/self/statm") else None
+    cuda_base = reset_peak(device)
     if rss is not None:
         rss.mark()
-    t0 = time.perf_counter()
-    one_step()
-    seconds = time.perf_counter() - t0
+    _, seconds = timed(one_step, device)
     name = f"{preset}_{modalities if modalities == 'camera' else 'both_' + fuser}"
     print(f"{name}_setup: images {tuple(batch.images.shape[1:])}, {batch.points.shape[0]} points, raster "
           f"{cfg.output_grid.shape}, params {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M, "
@@ -125,8 +122,8 @@ def bench_step(preset: str, modalities: str, fuser: str, root: Path, device: str
     if rss is not None:
         print(f"{name}_step_peak_growth_mib: {rss.growth_mib():.0f}")
         rss.close()
-    if device.startswith("cuda"):
-        print(f"{name}_step_peak_cuda_mib: {torch.cuda.max_memory_allocated() / 2**20:.0f}")
+    if is_cuda(device):
+        print(f"{name}_step_peak_cuda_mib: {peak_mib(device, cuda_base):.0f}")
 
 
 def main() -> int:
@@ -139,15 +136,15 @@ def main() -> int:
                    help="synthetic dataroot of the raster timing (written when missing)")
     p.add_argument("--raster-samples", type=int, default=20)
     p.add_argument("--skip-rasters", action="store_true")
-    p.add_argument("--device", default="cpu")
+    add_device_args(p, default="cpu")
     p.add_argument("--threads", type=int, default=torch.get_num_threads())
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    print(f"threads: {args.threads}, device: {args.device}")
+    print(f"threads: {args.threads}, device: {args.device}, amp: {args.amp}")
     if not args.skip_rasters:
         bench_rasters(synthetic_root(args.synthetic), args.raster_samples)
     for preset in [s for s in args.presets.split(",") if s]:
-        bench_step(preset, args.modalities, args.fuser, args.dataroot, args.device)
+        bench_step(preset, args.modalities, args.fuser, args.dataroot, args.device, args.amp)
     return 0
 
 

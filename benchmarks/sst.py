@@ -16,13 +16,12 @@ from __future__ import annotations
 import argparse
 import resource
 import sys
-import time
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from timing import best_time  # noqa: E402
+from timing import add_device_args, autocast, best_time, is_cuda, peak_mib, reset_peak, timed  # noqa: E402
 from window_attention import synthetic_voxels  # noqa: E402
 
 import unim2ae.models.lidar.sst as sst_module  # noqa: E402
@@ -38,7 +37,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--no-loop", action="store_true", help="skip the per-window-loop reference run")
-    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    add_device_args(ap)
     args = ap.parse_args()
 
     cfg = LidarConfig.paper()
@@ -52,19 +51,18 @@ def main() -> None:
     feats = torch.randn(coords.shape[0], cfg.d_model, device=dev)
 
     def step() -> None:
-        tokens = enc(feats[vis], masking.coords_bzyx[vis])
-        out = dec(tokens, masking)
-        out.pow(2).mean().backward()
+        with autocast(dev, args.amp):
+            tokens = enc(feats[vis], masking.coords_bzyx[vis])
+            out = dec(tokens, masking)
+        out.float().pow(2).mean().backward()
 
 
-    if dev == "cuda":
-        torch.cuda.synchronize()
-        torch.cuda.reset_peak_memory_stats()
+    base = reset_peak(dev)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     step()  # warm-up (counted in the peak)
     best = best_time(step, args.repeats, dev)
-    if dev == "cuda":
-        peak_mb = torch.cuda.max_memory_allocated() / 2**20
+    if is_cuda(dev):
+        peak_mb = peak_mib(dev, base)
     else:
         peak_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
     loop = None
@@ -74,12 +72,9 @@ def main() -> None:
             loop = best_time(step, 1, dev)
         finally:
             sst_module.window_attention = window_attention
-    t = time.perf_counter()
-    enc.layouts(masking.coords_bzyx[vis])
-    dec.layouts(masking.coords_bzyx)
-    layout_s = time.perf_counter() - t
+    _, layout_s = timed(lambda: (enc.layouts(masking.coords_bzyx[vis]), dec.layouts(masking.coords_bzyx)), dev)
     print(
-        f"device: {dev}; batch {args.batch}; voxels {coords.shape[0]}; visible {len(vis)}; "
+        f"device: {dev}; amp {args.amp}; batch {args.batch}; voxels {coords.shape[0]}; visible {len(vis)}; "
         f"decoder {masking.coords_bzyx.shape[0]}"
     )
     print(f"window_layouts_ms: {layout_s * 1e3:.1f}")

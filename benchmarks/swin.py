@@ -26,6 +26,7 @@ import time
 
 import torch
 import torch.nn.functional as F
+from timing import add_device_args, autocast, is_cuda, peak_mib, reset_peak, sync
 
 from unim2ae.models.camera.config import CameraConfig
 from unim2ae.models.camera.masking import random_grid_mask
@@ -91,42 +92,35 @@ def _run_variant(args) -> dict:
     mask = random_grid_mask(args.images, grid, args.mask_ratio, generator=torch.Generator().manual_seed(0)).to(device)
 
     def step():
-        if args.variant == "masked":
-            out = model(imgs, mask).tokens
-        elif args.variant == "ragged_unmasked":
-            out = model(imgs).tokens
-        else:
-            out = dense_swin(model, imgs)
+        with autocast(device, args.amp):
+            if args.variant == "masked":
+                out = model(imgs, mask).tokens
+            elif args.variant == "ragged_unmasked":
+                out = model(imgs).tokens
+            else:
+                out = dense_swin(model, imgs)
         out.float().square().mean().backward()
         model.zero_grad(set_to_none=True)
 
-    def sync():
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats()
-        base = torch.cuda.memory_allocated()
-    else:
-        base = _current_rss_kib()
-    sync()
+    base = reset_peak(device) if is_cuda(device) else _current_rss_kib()
+    sync(device)
     t0, c0 = time.perf_counter(), time.process_time()
     step()
-    sync()
+    sync(device)
     first, first_cpu = time.perf_counter() - t0, time.process_time() - c0
-    if device.type == "cuda":
-        peak_mib = (torch.cuda.max_memory_allocated() - base) / 2**20
+    if is_cuda(device):
+        peak = peak_mib(device, base)
     else:
-        peak_mib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024
+        peak = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024
     times, cpu = [], []
     for _ in range(args.repeats):
-        sync()
+        sync(device)
         t0, c0 = time.perf_counter(), time.process_time()
         step()
-        sync()
+        sync(device)
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
-    return {"seconds": min(times or [first]), "cpu_seconds": min(cpu or [first_cpu]), "peak_mib": peak_mib}
+    return {"seconds": min(times or [first]), "cpu_seconds": min(cpu or [first_cpu]), "peak_mib": peak}
 
 
 def main() -> int:
@@ -137,7 +131,7 @@ def main() -> int:
     p.add_argument("--mask-ratio", type=float, default=0.75)
     p.add_argument("--repeats", type=int, default=1, help="timed steps after the first (best is kept)")
     p.add_argument("--preset", choices=("paper", "tiny"), default="paper")
-    p.add_argument("--device", default="cpu")
+    add_device_args(p, default="cpu")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads per variant")
     p.add_argument("--variant", choices=("masked", "dense", "ragged_unmasked"), help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -150,15 +144,15 @@ def main() -> int:
         cmd = [sys.executable, __file__, "--variant", variant] + [
             f"--images={args.images}", f"--height={args.height}", f"--width={args.width}",
             f"--mask-ratio={args.mask_ratio}", f"--repeats={args.repeats}", f"--preset={args.preset}",
-            f"--device={args.device}", f"--threads={args.threads}",
+            f"--device={args.device}", f"--amp={args.amp}", f"--threads={args.threads}",
         ]
         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
         results[variant] = json.loads(out.strip().splitlines()[-1])
     m, d, r = results["masked"], results["dense"], results["ragged_unmasked"]
     # on a shared CPU the process CPU time is the steadier clock; on CUDA only wall time means anything
-    key = "seconds" if args.device.startswith("cuda") else "cpu_seconds"
+    key = "seconds" if is_cuda(args.device) else "cpu_seconds"
     print(f"setup: {args.images} x 3x{args.height}x{args.width}, preset {args.preset}, mask {args.mask_ratio}, "
-          f"device {args.device}, threads {args.threads}, clock {key}, best of {max(args.repeats, 1)}")
+          f"device {args.device}, amp {args.amp}, threads {args.threads}, clock {key}, best of {max(args.repeats, 1)}")
     for name, res in (("masked", m), ("dense", d), ("ragged_unmasked", r)):
         print(f"{name}_fwd_bwd_s: {res[key]:.3f}")
         print(f"{name}_fwd_bwd_wall_s: {res['seconds']:.3f}")

@@ -14,6 +14,7 @@ import argparse
 import time
 
 import torch
+from timing import add_device_args, autocast, timed
 
 from unim2ae.geometry.voxel_grid import VoxelGrid
 from unim2ae.ops.scatter import scatter_mean
@@ -36,7 +37,7 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=350_000)
     ap.add_argument("--reference-points", type=int, default=5_000)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    add_device_args(ap)  # --amp is accepted for uniformity: voxelisation is integer/fp32 geometry
     args = ap.parse_args()
 
     pts = synthetic_sweeps(args.points).to(args.device)
@@ -49,13 +50,9 @@ def main() -> None:
 
     best = float("inf")
     for _ in range(args.repeats):
-        if args.device == "cuda":
-            torch.cuda.synchronize()
-        t = time.perf_counter()
-        vox = run(pts, batch, voxelize)
-        if args.device == "cuda":
-            torch.cuda.synchronize()
-        best = min(best, time.perf_counter() - t)
+        with autocast(args.device, args.amp):
+            vox, seconds = timed(lambda: run(pts, batch, voxelize), args.device)
+        best = min(best, seconds)
     sub, sub_b = pts[: args.reference_points].cpu(), batch[: args.reference_points].cpu()
     t = time.perf_counter()
     run(sub, sub_b, voxelize_reference)

@@ -11,10 +11,9 @@ of 16 dims (d_model 128). Times one forward + backward of the attention core (q,
 from __future__ import annotations
 
 import argparse
-import time
 
 import torch
-from timing import best_time
+from timing import add_device_args, autocast, best_time, timed
 
 from unim2ae.ops.window_attention import plan_windows, window_attention, window_attention_reference, window_ids
 
@@ -43,28 +42,26 @@ def main() -> None:
     ap.add_argument("--heads", type=int, default=8)
     ap.add_argument("--head-dim", type=int, default=16)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    add_device_args(ap)
     args = ap.parse_args()
 
     coords = synthetic_voxels(args.voxels, batch=args.batch).to(args.device)
-    t = time.perf_counter()
-    ids = window_ids(coords, (1, 16, 16), (0, 8, 8), (2, 200, 200))
-    plan = plan_windows(ids)
-    plan_s = time.perf_counter() - t
+    plan, plan_s = timed(lambda: plan_windows(window_ids(coords, (1, 16, 16), (0, 8, 8), (2, 200, 200))), args.device)
     L = coords.shape[0]
     q, k, v = (torch.randn(L, args.heads, args.head_dim, device=args.device, requires_grad=True) for _ in range(3))
 
     def step(fn):
         def run():
-            out = fn(q, k, v, plan)
-            out.sum().backward()
+            with autocast(args.device, args.amp):
+                out = fn(q, k, v, plan)
+            out.float().sum().backward()
 
         return run
 
     fast = best_time(step(window_attention), args.repeats, args.device)
     loop = best_time(step(window_attention_reference), max(1, args.repeats - 1), args.device)
     sizes = {b.length: b.num_windows for b in plan.buckets}
-    print(f"device: {args.device}; tokens {L}; windows {plan.num_windows}; windows per bucket {sizes}")
+    print(f"device: {args.device}; amp {args.amp}; tokens {L}; windows {plan.num_windows}; windows per bucket {sizes}")
     print(f"plan_ms: {plan_s * 1e3:.1f}")
     print(f"bucketed_fwd_bwd_ms: {fast * 1e3:.1f}")
     print(f"loop_fwd_bwd_ms: {loop * 1e3:.1f}")
