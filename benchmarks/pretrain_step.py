@@ -169,7 +169,7 @@ def run_one(args) -> dict:
         opt.state[p_]["exp_avg_sq"] = torch.zeros_like(p_)
     ops = official_ops() if args.ops == "official" else contextlib.nullcontext()
 
-    seconds: dict[str, float] = {}
+    seconds: dict[str, float] = {}  # filled by timed(), the latest step
     stage_mib: dict[str, float] = {}
     rss = RssPeak() if os.path.exists("/proc/self/statm") else None
 
@@ -187,9 +187,17 @@ def run_one(args) -> dict:
         if args.warmup:  # untimed step first (allocator, caches); the timed step then reuses its memory
             step(model, opt, batch, 0, lambda name: contextlib.nullcontext())
         base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        t0 = time.perf_counter()
-        losses = step(model, opt, batch, 0, timed)
-        total = time.perf_counter() - t0
+        best, losses = None, None
+        for _ in range(max(1, args.repeats)):  # the fastest of the repeats (a shared CPU stalls at random)
+            seconds.clear()
+            stage_mib.clear()
+            t0 = time.perf_counter()
+            got = step(model, opt, batch, 0, timed)
+            total = time.perf_counter() - t0
+            losses = losses or got  # the first step's losses: the parity check compares the same weights
+            if best is None or total < best[0]:
+                best = (total, dict(seconds), dict(stage_mib))
+        total, seconds, stage_mib = best
         peak_mib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024
         if rss is not None:
             rss.close()
@@ -243,6 +251,7 @@ def child(args, ops: str) -> dict:
                "--threads", str(args.threads), "--json", str(out)]
         cmd += ["--no-flops"] if args.no_flops else []
         cmd += ["--warmup"] if args.warmup else []
+        cmd += ["--repeats", str(args.repeats)]
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
         return json.loads(out.read_text())
 
@@ -256,9 +265,13 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=torch.get_num_threads())
     p.add_argument("--no-flops", action="store_true", help="skip the FLOP-counting pass")
     p.add_argument("--warmup", action="store_true", help="one untimed step before the timed one")
+    p.add_argument("--repeats", type=int, help="timed steps per variant, the fastest reported "
+                   "(default: 1 at the paper preset, 5 at tiny)")
     p.add_argument("--rtol", type=float, default=1e-3, help="loss terms of both variants must agree to this")
     p.add_argument("--json", type=Path, help=argparse.SUPPRESS)
     args = p.parse_args()
+    if args.repeats is None:
+        args.repeats = 1 if args.preset == "paper" else 5
     if args.ops != "both":
         r = run_one(args)
         if args.json:
@@ -267,6 +280,8 @@ def main() -> int:
         print(f"preset: {args.preset}, ops {args.ops}, batch 1, {r['points']} points, {r['images']}, "
               f"threads {args.threads}, params {r['params_m']:.2f}M")
         report(r)
+        if args.preset == "tiny":
+            print(f"tiny_step_s: {r['step_seconds']:.3f}")
         return 0
 
     ours, official = child(args, "ours"), child(args, "official")
@@ -285,6 +300,8 @@ def main() -> int:
     comps = [n for n in ours["seconds"] if n in official["seconds"]]
     for n in comps:
         print(f"speedup_{n}: {official['seconds'][n] / max(ours['seconds'][n], 1e-9):.2f}")
+    if args.preset == "tiny":
+        print(f"tiny_step_s: {ours['step_seconds']:.3f}")
     print(f"memory_ratio_vs_official_ops: {ours['peak_mib'] / max(official['peak_mib'], 1e-9):.2f}")
     print(f"speedup_vs_official_ops: {official['step_seconds'] / ours['step_seconds']:.2f}")
     return 0
