@@ -9,8 +9,9 @@ seeds), so only the decode differs.
 
 Also: the per-stage milliseconds of one training sample (each pipeline function of
 ``unim2ae.data.dataset`` wrapped with a timer; ``other`` = the rest of ``make_sample``), collation of
-a batch of 4, and the samples/s of a LiDAR-only and a camera-only dataset (``modalities=``). Every
-rate is one process, i.e. per DataLoader worker.
+a batch of 4, the samples/s of a LiDAR-only and a camera-only dataset (``modalities=``), and the
+dataset against ``PlainPipeline`` (the same values by the plain steps the pipeline used before its
+speed-ups: ``pipeline_speedup_vs_plain``). Every rate is one process, i.e. per DataLoader worker.
 
 Ends with ``name: value`` lines, the last one ``decode_speedup: X`` (train pipeline, draft / full).
 """
@@ -25,13 +26,22 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from unim2ae.data import dataset as dataset_mod
-from unim2ae.data.batch import collate
+from unim2ae.data.batch import Sample, collate
 from unim2ae.data.config import DataConfig
 from unim2ae.data.dataset import PretrainDataset
 from unim2ae.data.nuscenes import NuScenesIndex
+from unim2ae.data.transforms import (
+    LidarAug,
+    load_augmented_image,
+    normalize_image,
+    sample_image_aug,
+    sample_lidar_aug,
+)
+from unim2ae.geometry.augmentation import fold_lidar2img
 from unim2ae.geometry.voxel_grid import VoxelGrid
 
 DEFAULT_ROOT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "nuscenes-real-frame"
@@ -53,6 +63,52 @@ def interleaved_rates(datasets: dict[str, PretrainDataset], samples: int) -> dic
             ds[epoch % len(ds)]
             times[name].append(time.perf_counter() - start)
     return {name: 1.0 / statistics.median(t) for name, t in times.items()}
+
+
+def _reference_transform_xyz(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    out = points.copy()
+    m = np.asarray(matrix, dtype=np.float64)
+    out[:, :3] = (points[:, :3].astype(np.float64) @ m[:3, :3].T + m[:3, 3]).astype(points.dtype)
+    return out
+
+
+class PlainPipeline(PretrainDataset):
+    """The same sample by the plain steps (the pipeline before its speed-ups, same values): row-wise
+    ``xyz @ R^T + t``, a float64 range test, boolean then permutation indexing, one normalised tensor
+    per image then ``torch.stack``, a full projection count per camera."""
+
+    def make_sample(self, keyframe, rng):
+        cfg = self.cfg
+        key = dataset_mod.load_key(keyframe, cfg)
+        if cfg.check_projection:
+            for cam in keyframe.cameras:
+                if dataset_mod.count_in_image(key[:, :3], cam.lidar2img, cam.width, cam.height) == 0:
+                    raise RuntimeError("calibration")
+        points = dataset_mod.load_multisweep(keyframe, cfg, rng, key=key)
+        lidar_aug = sample_lidar_aug(cfg, rng) if rng is not None else LidarAug()
+        lidar_aug_m = lidar_aug.matrix()
+        points = _reference_transform_xyz(points, lidar_aug_m)
+        points = points[((points[:, :3] > self.range_lo) & (points[:, :3] < self.range_hi)).all(axis=1)]
+        images, lidar2img, img_aug = [], [], []
+        for cam in keyframe.cameras:
+            aug = sample_image_aug(cfg, (cam.width, cam.height), rng)
+            img = load_augmented_image(cam.path, aug, draft=cfg.jpeg_draft)
+            images.append(normalize_image(img, cfg.mean, cfg.std))
+            img_aug.append(aug.matrix())
+            lidar2img.append(fold_lidar2img(cam.lidar2img, aug.matrix(), lidar_aug_m))
+        boxes, labels = dataset_mod.box_array(keyframe)
+        if rng is not None and cfg.shuffle_points:
+            points = points[rng.permutation(len(points))]
+        return Sample(
+            points=torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)),
+            images=torch.stack(images),
+            lidar2img=torch.from_numpy(np.stack(lidar2img)).float(),
+            img_aug=torch.from_numpy(np.stack(img_aug)).float(),
+            lidar_aug=torch.from_numpy(lidar_aug_m).float(),
+            boxes=torch.from_numpy(boxes).float(),
+            labels=torch.from_numpy(labels),
+            token=keyframe.token,
+        )
 
 
 STAGES = ("load_key", "load_multisweep", "transform_xyz", "in_data_range", "load_augmented_image",
@@ -123,6 +179,12 @@ def main() -> None:
         }
         for name, rate in interleaved_rates(datasets, args.samples).items():
             results[mode, name] = rate
+    plain = {"plain": PlainPipeline(index, base, GRID, train=True, seed=0),
+             "fast": PretrainDataset(index, base, GRID, train=True, seed=0)}
+    a, b = plain["plain"][0], plain["fast"][0]
+    if not (torch.equal(a.points, b.points) and torch.equal(a.images, b.images)):
+        raise SystemExit("loader: the plain pipeline and the dataset disagree")
+    results.update({("train", k): v for k, v in interleaved_rates(plain, args.samples).items()})
     for mod in ("lidar", "camera"):
         ds = {mod: PretrainDataset(index, base, GRID, train=True, seed=0, modalities=mod)}
         results["train", mod] = interleaved_rates(ds, args.samples)[mod]
@@ -142,6 +204,8 @@ def main() -> None:
     for mode in ("train", "test"):
         print(f"{mode}_samples_per_s_full_decode: {results[mode, 'full']:.2f}")
         print(f"{mode}_samples_per_s_draft_decode: {results[mode, 'draft']:.2f}")
+    print(f"train_samples_per_s_plain_pipeline: {results['train', 'plain']:.2f}")
+    print(f"pipeline_speedup_vs_plain: {results['train', 'fast'] / results['train', 'plain']:.2f}")
     print(f"samples_per_s_per_worker: {results['train', 'draft']:.2f}")
     print(f"test_decode_speedup: {results['test', 'draft'] / results['test', 'full']:.2f}")
     print(f"decode_speedup: {results['train', 'draft'] / results['train', 'full']:.2f}")
