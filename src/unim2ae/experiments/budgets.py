@@ -9,7 +9,8 @@
   writes the commands (``OUT/commands.sh``) and reports the runs that are complete.
 
 ``small`` is ``tiny`` with a deeper SST encoder (2 blocks instead of 1, the same widths so that pre-training
-exports load into the detector) -- overrides, not a preset of :mod:`unim2ae.config`.
+exports load into the detector), a 50-query head and a fine-tuning rate of 2e-4 -- overrides, not a preset of
+:mod:`unim2ae.config`.
 """
 
 from __future__ import annotations
@@ -19,7 +20,10 @@ from dataclasses import dataclass, field
 from unim2ae.experiments.probe import ProbeConfig
 
 SMALL_PRETRAIN_OVERRIDES: tuple[str, ...] = ("model.lidar.encoder_blocks=2",)
-SMALL_FINETUNE_OVERRIDES: tuple[str, ...] = ("model.lidar.encoder_blocks=2",)
+# the detector: 50 queries (a held-out synthetic keyframe holds ~15-20 boxes within +-25.6 m; the tiny head has
+# 20), and a tenth of the tiny schedule's rate (its cyclic peak, 1e-2, kept the training loss flat; docs/reproduce.md)
+SMALL_FINETUNE_OVERRIDES: tuple[str, ...] = ("model.lidar.encoder_blocks=2", "model.head.num_proposals=50",
+                                             "train.lr=0.0002")
 
 FRACTIONS: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
 
@@ -95,8 +99,9 @@ BUDGETS: dict[str, Budget] = {
     ),
     "cpu": Budget(
         name="cpu", preset="small", base_preset="tiny", pretrain_overrides=SMALL_PRETRAIN_OVERRIDES,
-        finetune_overrides=SMALL_FINETUNE_OVERRIDES, pretrain_steps=300, finetune_epochs=8, batch_size=2, seeds=3,
-        world=CPU_WORLD, default_tables=("detection", "data_efficiency"),
+        finetune_overrides=SMALL_FINETUNE_OVERRIDES, pretrain_steps=300, finetune_epochs=20, batch_size=2, seeds=3,
+        fractions=(0.2, 1.0), world=CPU_WORLD, default_tables=("detection", "data_efficiency"),
+        eval_class_range=25.0, probe=ProbeConfig(),
         notes=("the miniature: small models and a small synthetic world; directions, not magnitudes",),
     ),
     "full": Budget(
