@@ -4,8 +4,9 @@
 
 1. makes a tiny synthetic dataroot (1 scene x 2 keyframes, 352 x 198 images);
 2. runs ``unim2ae pretrain --preset tiny`` for ``--steps`` steps uninterrupted (checkpoint every step) and times it;
-3. runs it again, sending SIGKILL at a random moment (uniform over the reference run's duration) ``--kills``
-   times; after each kill it continues with ``--resume`` (or, killed before the first checkpoint, starts
+3. runs it again, sending SIGKILL at a random moment ``--kills`` times (after a random one of the steps still to
+   do, or during the start-up, plus a random part of a step: in the forward, backward, or a checkpoint
+   write); after each kill it continues with ``--resume`` (or, killed before the first checkpoint, starts
    again with ``--overwrite``: the directory holds only config.yaml and cannot be resumed);
 4. compares the per-step losses of ``metrics.jsonl`` with the uninterrupted run's, bit for bit.
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -64,18 +66,18 @@ def main(argv: list[str] | None = None) -> int:
               "--train.ckpt_interval=1", "--train.progress=false"]
     t0 = time.perf_counter()
 
-    ref = work / f"reference-{a.steps}"
-    if _checkpoint_step(ref) != a.steps:
-        start = time.perf_counter()
-        subprocess.run(_unim2ae("pretrain", *common, "--out", str(ref), "--overwrite"), env=env, check=True,
-                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        ref_s = time.perf_counter() - start
-    else:
-        ref_s = float((work / "reference_s.txt").read_text()) if (work / "reference_s.txt").exists() else 30.0
-    (work / "reference_s.txt").write_text(f"{ref_s}\n")
+    ref = work / "reference"  # always rerun: a reference from other code would not be comparable
+    start = time.perf_counter()
+    subprocess.run(_unim2ae("pretrain", *common, "--out", str(ref), "--overwrite"), env=env, check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ref_s = time.perf_counter() - start
     expected = _losses(ref)
+    from unim2ae.train.logging import read_metrics
+
+    step_s = max(0.1, sum(r["step_s"] for r in read_metrics(ref) if "step_s" in r) / max(1, len(expected)))
 
     run = work / "soak"
+    shutil.rmtree(run, ignore_errors=True)  # a fresh soak every time
     kills = redone = 0
     first = True
     while True:
@@ -86,7 +88,11 @@ def main(argv: list[str] | None = None) -> int:
         first = False
         proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         if kills < a.kills:
-            deadline = time.perf_counter() + rng.uniform(0.05, 1.0) * ref_s
+            # a random moment: after a random step of what is left (the start-up included), plus part of a step
+            target = rng.randint(min(_checkpoint_step(run), a.steps - 1), a.steps - 1)
+            while proc.poll() is None and max(_losses(run), default=0) < target:
+                time.sleep(0.05)
+            deadline = time.perf_counter() + rng.uniform(0.0, 1.0) * step_s
             while proc.poll() is None and time.perf_counter() < deadline:
                 time.sleep(0.02)
             if proc.poll() is None:
