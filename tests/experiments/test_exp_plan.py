@@ -34,8 +34,9 @@ def test_smoke_plan_shares_runs_between_tables():
 def test_cpu_default_plan_is_seeds_times_fractions():
     plan = make_plan(BUDGETS["cpu"], BUDGETS["cpu"].default_tables, seeds=3)
     assert plan.pretrain == ("unim2ae",)
-    assert len(plan.finetune) == 2 * 5 * 3
+    assert len(plan.finetune) == 2 * len(BUDGETS["cpu"].fractions) * 3  # scratch and UniM2AE, each fraction, 3 seeds
     assert {j.seed for j in plan.finetune} == {0, 1, 2}
+    assert {j.fraction for j in plan.finetune} == set(BUDGETS["cpu"].fractions) == {0.2, 1.0}
 
 
 def test_budget_folder_refuses_another_budget(tmp_path):
