@@ -13,7 +13,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, help="output folder (points.npy, objects.npz, meta.json)")
     parser.add_argument("--sweeps", type=int, default=10, help="sweeps merged with the key frame (official 10)")
     parser.add_argument("--close-radius", type=float, default=1.0, help="square close filter per frame, metres")
-    parser.add_argument("--cache-dir", default=None, help="index cache folder (default: <dataroot>/.unim2ae_cache)")
+    parser.add_argument("--cache-dir", default=None,
+                        help="index cache folder (default: $UNIM2AE_CACHE_DIR, else ~/.cache/unim2ae)")
 
 
 def run(args) -> int:
