@@ -114,8 +114,13 @@ def test_cli_run_killed_inside_a_checkpoint_write_resumes_exactly(demo_root, tmp
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
     assert [p.name for p in list_checkpoints(run / "checkpoints")] == ["step_00000001"]
-    assert main(["pretrain", "--resume", str(run)]) == 0
-    assert main(args(tmp_path / "straight")) == 0
+    # resume and the reference run as fresh processes too, like the killed one: this pytest process imported the
+    # code when the session began, and in a checkout others edit meanwhile its config dataclasses can lack a key
+    # the subprocess wrote (the resume then fails with a ConfigError, exit 2), or its kernels can differ
+    for argv in (["pretrain", "--resume", str(run)], args(tmp_path / "straight")):
+        done = subprocess.run([sys.executable, "-m", "unim2ae", *argv], env={**os.environ, "OMP_NUM_THREADS": "1"},
+                              capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-3000:]
     assert _losses(run) == _losses(tmp_path / "straight") and sorted(_losses(run)) == [1, 2, 3]
 
 
