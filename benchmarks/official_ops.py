@@ -157,7 +157,7 @@ def swin_attention_official(self, x, coords_yx, plan, rel_index=()):
     if groups is None:
         _, image, n_img = _LAYOUT_IMAGES[id(plan)]
         groups = _GROUPS[id(plan)] = _SwinGroups(plan, image, self.window, n_img)
-    tok, lab = groups.token_index, groups.label
+    tok, lab = groups.token_index.to(x.device), groups.label.to(x.device)
     G, T = tok.shape
     pad = tok < 0
     qkv = self.qkv(x).view(L, 3, H, C // H)
@@ -181,7 +181,7 @@ def chamfer_distance_official(src, dst, src_padding=None, dst_padding=None) -> C
     """``(N, K, 3)`` vs ``(N, M, 3)``: the ``(N, K, M, 3)`` differences, padded slots at ``+inf``."""
     sv, dv = _valid(src, src_padding), _valid(dst, dst_padding)
     d = (src[:, :, None, :] - dst[:, None, :, :]).pow(2).sum(-1)  # (N, K, M)
-    inf = torch.tensor(float("inf"), dtype=d.dtype)
+    inf = torch.tensor(float("inf"), dtype=d.dtype, device=d.device)
     s2d = torch.where(dv[:, None, :], d, inf).min(dim=2).values
     d2s = torch.where(sv[:, :, None], d, inf).min(dim=1).values
     has_dst, has_src = dv.any(1, keepdim=True), sv.any(1, keepdim=True)

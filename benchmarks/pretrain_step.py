@@ -16,7 +16,10 @@ the FLOP column (matmuls and convs are).
 ``--ops both`` (default) runs ours and the official algorithms each in a fresh process on the same
 batch, weights and masks, checks that every loss term agrees (``--rtol``), prints both breakdowns
 (``ours_*`` / ``official_*``), per-stage speedups, ``memory_ratio_vs_official_ops`` and last
-``speedup_vs_official_ops``. ``--ops ours|official`` runs one variant here.
+``speedup_vs_official_ops``. ``--ops ours|official`` runs one variant here. ``--device`` / ``--amp``
+(``benchmarks/timing.py``): the step on that device (every stage synchronised; on CUDA the peak is the
+allocator's, ``max_memory_allocated`` above what is held before the step), the forward stages under
+autocast (no GradScaler: fp16 times the same work, its gradients are not scaled).
 
     python benchmarks/pretrain_step.py --threads 2 --no-flops     # paper preset, batch 1, real frame
     python benchmarks/pretrain_step.py --preset tiny --no-flops   # seconds instead of minutes
@@ -48,7 +51,8 @@ from unim2ae.models.unim2ae import UniM2AE, Volumes
 from unim2ae.presets import preset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from official_ops import official_ops  # noqa: E402  (a sibling benchmark module)
+from official_ops import official_ops  # noqa: E402  (sibling benchmark modules)
+from timing import add_device_args, autocast, is_cuda, peak_mib, reset_peak, sync  # noqa: E402
 
 DEFAULT_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "nuscenes-real-frame"
 
@@ -91,41 +95,42 @@ def load_batch(root: Path, name: str, grid, cache: Path):
     return collate([PretrainDataset(index, dcfg, grid, train=True, seed=0)[0]])
 
 
-def step(model: UniM2AE, opt, batch, seed: int, measure) -> dict[str, float]:
+def step(model: UniM2AE, opt, batch, seed: int, measure, amp=contextlib.nullcontext) -> dict[str, float]:
     """The model's forward, one named stage at a time (same calls as ``UniM2AE.forward``), then the
     backward stage by stage in reverse.
 
     Stage outputs are detached into fresh leaves at every boundary, so each stage's backward is one
     ``backward`` call fed with the gradient its consumers left on those leaves: the same gradients as
     one ``loss.backward()`` (chain rule, split at the boundaries), each stage timed on its own.
+    ``amp``: an autocast context factory around every forward stage (the backward runs outside it).
     Returns the unweighted loss terms and the total as floats."""
     gen = torch.Generator().manual_seed(seed)
 
     def cut(t: torch.Tensor) -> torch.Tensor:
         return t.detach().requires_grad_(t.requires_grad)
 
-    with measure("lidar_encode_decode"):  # voxelize, VFE, mask, SST encoder + decoder
+    with measure("lidar_encode_decode"), amp():  # voxelize, VFE, mask, SST encoder + decoder
         lidar = model.encode_lidar(batch, gen)
-    with measure("camera_encoder"):  # mask, masked Swin, full grid
+    with measure("camera_encoder"), amp():  # mask, masked Swin, full grid
         camera = model.encode_camera(batch, gen)
     lidar_in = replace(lidar, feats=cut(lidar.feats))
     grid_a, grid_b = cut(camera.grid), cut(camera.grid)  # camera grid: read by camera->volume and volume->image
-    with measure("lidar_to_volume"):
+    with measure("lidar_to_volume"), amp():
         vol_l = model.lidar_to_volume(lidar_in.feats, lidar.coords_bzyx, batch.batch_size)
-    with measure("camera_to_volume"):
+    with measure("camera_to_volume"), amp():
         vol_c = model.camera_to_volume(grid_a, batch.lidar2img, batch.image_size)
     vol_l_in, vol_c_in = cut(vol_l), cut(vol_c)
-    with measure("mmim"):
+    with measure("mmim"), amp():
         vols = model.interact(Volumes(lidar=vol_l_in, camera=vol_c_in))
     fused_l, fused_c = cut(vols.lidar), cut(vols.camera)
-    with measure("lidar_heads_loss"):
+    with measure("lidar_heads_loss"), amp():
         pred = model.lidar_heads(model.volume_to_lidar_tokens(fused_l, lidar))
         terms = lidar_losses(pred, lidar.targets, lidar.fake, lidar.masked)
         lidar_loss = weighted_sum(terms, {k: model.loss_weights[k] for k in terms})
-    with measure("volume_to_image"):
+    with measure("volume_to_image"), amp():
         tokens = model.volume_to_camera_tokens(fused_c, batch, replace(camera, grid=grid_b))
     tokens_in = cut(tokens)
-    with measure("camera_decoder_loss"):
+    with measure("camera_decoder_loss"), amp():
         terms["camera_pixel"] = model.camera_loss(model.camera_decoder(tokens_in), camera)
         camera_loss = model.loss_weights["camera_pixel"] * terms["camera_pixel"]
     values = {k: float(v.detach()) for k, v in terms.items()}
@@ -160,8 +165,10 @@ def run_one(args) -> dict:
     cfg = preset(args.preset)
     if cfg.modalities != "both":
         raise SystemExit("pretrain_step: the benchmark runs both modalities")
+    device = torch.device(args.device)
     batch = load_batch(args.dataroot, args.preset, cfg.lidar.grid, Path("/tmp") / f"unim2ae_bench_{os.getuid()}")
-    model = UniM2AE(cfg).train()
+    batch = batch.to(device)
+    model = UniM2AE(cfg).train().to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=2.5e-4, betas=(0.95, 0.99), weight_decay=1e-3)
     for p_ in model.parameters():  # optimizer state exists before the measured step
         opt.state[p_]["step"] = torch.tensor(0.0)
@@ -169,36 +176,44 @@ def run_one(args) -> dict:
         opt.state[p_]["exp_avg_sq"] = torch.zeros_like(p_)
     ops = official_ops() if args.ops == "official" else contextlib.nullcontext()
 
+    def amp():
+        return autocast(device, args.amp)
+
     seconds: dict[str, float] = {}  # filled by timed(), the latest step
     stage_mib: dict[str, float] = {}
-    rss = RssPeak() if os.path.exists("/proc/self/statm") else None
+    rss = RssPeak() if os.path.exists("/proc/self/statm") and not is_cuda(device) else None
 
     @contextlib.contextmanager
     def timed(name):
         if rss is not None:
             rss.mark()
+        sync(device)
         t0 = time.perf_counter()
         yield
+        sync(device)
         seconds[name] = time.perf_counter() - t0
         if rss is not None:
             stage_mib[name] = rss.growth_mib()
 
     with ops:
         if args.warmup:  # untimed step first (allocator, caches); the timed step then reuses its memory
-            step(model, opt, batch, 0, lambda name: contextlib.nullcontext())
+            step(model, opt, batch, 0, lambda name: contextlib.nullcontext(), amp)
         base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        cuda_base = reset_peak(device)
         best, losses = None, None
         for _ in range(max(1, args.repeats)):  # the fastest of the repeats (a shared CPU stalls at random)
             seconds.clear()
             stage_mib.clear()
             t0 = time.perf_counter()
-            got = step(model, opt, batch, 0, timed)
+            got = step(model, opt, batch, 0, timed, amp)
             total = time.perf_counter() - t0
             losses = losses or got  # the first step's losses: the parity check compares the same weights
             if best is None or total < best[0]:
                 best = (total, dict(seconds), dict(stage_mib))
         total, seconds, stage_mib = best
-        peak_mib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024
+        peak = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024
+        if is_cuda(device):  # the device's allocator peak above what the model, state and batch hold
+            peak = peak_mib(device, cuda_base)
         if rss is not None:
             rss.close()
 
@@ -210,9 +225,9 @@ def run_one(args) -> dict:
                     yield
                 flops[name] = fc.get_total_flops()
 
-            step(model, opt, batch, 0, counted)
+            step(model, opt, batch, 0, counted, amp)
     return {
-        "seconds": seconds, "stage_mib": stage_mib, "flops": flops, "step_seconds": total, "peak_mib": peak_mib,
+        "seconds": seconds, "stage_mib": stage_mib, "flops": flops, "step_seconds": total, "peak_mib": peak,
         "losses": losses, "points": int(batch.points.shape[0]),
         "images": f"{batch.images.shape[0] * batch.images.shape[1]} images {tuple(batch.images.shape[-2:])}",
         "params_m": sum(p_.numel() for p_ in model.parameters()) / 1e6,
@@ -248,7 +263,7 @@ def child(args, ops: str) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "r.json"
         cmd = [sys.executable, __file__, "--ops", ops, "--preset", args.preset, "--dataroot", str(args.dataroot),
-               "--threads", str(args.threads), "--json", str(out)]
+               "--threads", str(args.threads), "--device", args.device, "--amp", args.amp, "--json", str(out)]
         cmd += ["--no-flops"] if args.no_flops else []
         cmd += ["--warmup"] if args.warmup else []
         cmd += ["--repeats", str(args.repeats)]
@@ -263,6 +278,7 @@ def main() -> int:
                    help="ours, the official algorithms (benchmarks/official_ops.py), or both in two processes")
     p.add_argument("--dataroot", type=Path, default=Path(os.environ.get("UNIM2AE_REAL_FRAME", DEFAULT_ROOT)))
     p.add_argument("--threads", type=int, default=torch.get_num_threads())
+    add_device_args(p, default="cpu")
     p.add_argument("--no-flops", action="store_true", help="skip the FLOP-counting pass")
     p.add_argument("--warmup", action="store_true", help="one untimed step before the timed one")
     p.add_argument("--repeats", type=int, help="timed steps per variant, the fastest reported "
@@ -277,7 +293,8 @@ def main() -> int:
         if args.json:
             args.json.write_text(json.dumps(r))
             return 0
-        print(f"preset: {args.preset}, ops {args.ops}, batch 1, {r['points']} points, {r['images']}, "
+        print(f"preset: {args.preset}, ops {args.ops}, device {args.device}, amp {args.amp}, batch 1, "
+              f"{r['points']} points, {r['images']}, "
               f"threads {args.threads}, params {r['params_m']:.2f}M")
         report(r)
         if args.preset == "tiny":
