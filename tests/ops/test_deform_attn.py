@@ -141,3 +141,35 @@ def test_chunk_budget_follows_the_device():
     # any accelerator index: the type decides (cuda:1 is a CUDA device too)
     assert default_chunk_bytes("cuda:1") == default_chunk_bytes(torch.device("cuda")) == ACCELERATOR_CHUNK_BYTES
     assert ACCELERATOR_CHUNK_BYTES > 32 * DEFAULT_CHUNK_BYTES
+
+
+@pytest.mark.parametrize("d", [3, "3z1"])
+def test_compiled_path_code_matches_reference_and_falls_back_without_a_compiler(monkeypatch, d):
+    # the compiled path's own code (fixed-size padded chunks, fused-form gradients) run eagerly, as it
+    # runs where torch.compile fails; dynamo + inductor on it are checked at full size by
+    # benchmarks/deform_attn.py --impl compiled (a compile takes minutes here, too long for a test)
+    from unim2ae.ops import deform_attn_compiled
+
+    def no_compiler(fn, **kwargs):
+        def fail(*args):
+            raise RuntimeError("no C++ compiler found")
+        return fail
+
+    monkeypatch.setattr(torch, "compile", no_compiler)
+    monkeypatch.setattr(deform_attn_compiled, "_COMPILED", {})
+    monkeypatch.setattr(deform_attn_compiled, "_FAILED", [])
+    monkeypatch.setattr(deform_attn_compiled, "CHUNK_QUERIES", 4)  # 7 queries: a full and a padded chunk
+    value, shapes, starts, loc, attn = _inputs(d, B=2, Q=7, H=3, Dh=4, K=3)
+    grads = []
+    for impl in ("reference", "compiled"):
+        v, lc, a = (t.clone().requires_grad_(True) for t in (value, loc, attn))
+        if impl == "compiled":
+            with pytest.warns(RuntimeWarning, match="eagerly"):
+                out = deform_attn(v, shapes, starts, lc, a, impl=impl)
+        else:
+            out = deform_attn(v, shapes, starts, lc, a, impl=impl)
+        (out * torch.randn(out.shape, generator=torch.Generator().manual_seed(1))).sum().backward()
+        grads.append((out.detach(), v.grad, lc.grad, a.grad))
+    assert deform_attn_compiled.compile_failed()
+    for r, g in zip(*grads):
+        torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-5)

@@ -46,7 +46,7 @@ import torch.nn.functional as F
 from unim2ae import debug
 from unim2ae.geometry.precision import full_precision
 
-Impl = Literal["auto", "reference", "gather"]
+Impl = Literal["auto", "reference", "gather", "compiled"]
 # Working-set budget of one query chunk, per device type. CPU: 32 MiB, tuned on this 2-core machine (the
 # forward needs only corner indices and weights per query, no Dh factor, so its chunks are ~Dh times
 # larger; few large ops also suffer least from the thread wake-up stalls of a loaded CPU; the backward's
@@ -360,6 +360,16 @@ def deform_attn_gather(
     )
 
 
+def _compiled(value, spatial_shapes, level_start, sampling_locations, attention_weights) -> torch.Tensor:
+    """``impl="compiled"``: the gather formulation through ``torch.compile`` (:mod:`.deform_attn_compiled`)."""
+    from unim2ae.ops.deform_attn_compiled import deform_attn_compiled
+
+    shapes = static_shapes(spatial_shapes)
+    _check(value, shapes, level_start, sampling_locations, attention_weights)
+    dtype = torch.promote_types(value.dtype, sampling_locations.dtype)
+    return deform_attn_compiled(value.to(dtype), shapes, sampling_locations.to(dtype), attention_weights.to(dtype))
+
+
 def deform_attn(
     value: torch.Tensor,
     spatial_shapes: torch.Tensor,
@@ -380,9 +390,9 @@ def deform_attn(
     """
     if impl == "auto":
         impl = auto_impl(value.device)
-    if impl not in ("reference", "gather"):
-        raise ValueError(f"deform_attn: unknown impl {impl!r}; use 'auto', 'reference' or 'gather'")
-    fn = deform_attn_reference if impl == "reference" else deform_attn_gather
+    if impl not in ("reference", "gather", "compiled"):
+        raise ValueError(f"deform_attn: unknown impl {impl!r}; use 'auto', 'reference', 'gather' or 'compiled'")
+    fn = {"reference": deform_attn_reference, "gather": deform_attn_gather, "compiled": _compiled}[impl]
     with full_precision():
         return fn(value, spatial_shapes, level_start, sampling_locations, attention_weights)
 
