@@ -98,7 +98,8 @@ def prepare(args):
         from unim2ae.downstream.init import parse_sources
 
         init = tuple(f"{k}={Path(v).resolve()}" for k, v in parse_sources(args.init).items())
-    source = rc.DataSource(root=str(args.data), version=args.version or "v1.0-mini", split=args.split or "")
+    source = rc.DataSource(root=str(args.data), version=args.version or "v1.0-mini", split=args.split or "",
+                           skip_samples=str(args.skip_bad_samples or ""))
     index = rc.open_index(source)
     if segmentation:
         if args.gt_database:

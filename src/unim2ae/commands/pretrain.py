@@ -35,12 +35,15 @@ def add_arguments(parser) -> None:
 
 
 def add_safety_arguments(parser) -> None:
-    """``--overwrite`` and ``--trust-pickle`` (shared with ``finetune``)."""
+    """``--overwrite``, ``--trust-pickle`` and ``--skip-bad-samples`` (shared with ``finetune``)."""
     parser.add_argument("--overwrite", action="store_true",
                         help="let a new run replace the run files (config.yaml, metrics.jsonl, checkpoints/ ...) in a "
                         "non-empty --out; without it a non-empty --out is refused")
     parser.add_argument("--trust-pickle", action="store_true",
                         help="let --resume load a training state that needs unpickling (only for files you trust)")
+    parser.add_argument("--skip-bad-samples", metavar="FILE", default=None,
+                        help="leave out the samples listed in FILE (one sample token per line, e.g. from "
+                        "`unim2ae check-data --bad-samples-out`); the count left out is printed")
 
 
 def normalize_overrides(extra: list[str]) -> list[str]:
@@ -151,7 +154,8 @@ def prepare(args):
     if not args.data or not args.out:
         raise ConfigError("give --data DATAROOT and --out RUN_DIR (or --resume RUN_DIR)")
     run_dir = check_out(args)
-    source = rc.DataSource(root=str(args.data), version=args.version or "v1.0-mini", split=args.split or "")
+    source = rc.DataSource(root=str(args.data), version=args.version or "v1.0-mini", split=args.split or "",
+                           skip_samples=str(args.skip_bad_samples or ""))
     index = rc.open_index(source)
     cfg = rc.resolve(args.preset or "paper", source, source_width=rc.source_width(index), epochs=args.epochs,
                      steps=args.steps, batch_size=args.batch_size, overrides=overrides)

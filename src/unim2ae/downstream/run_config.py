@@ -174,14 +174,10 @@ def build_model(cfg: FinetuneRunConfig):
 
 
 def keyframes_of(cfg: FinetuneRunConfig, split: str | None = None, index=None):
-    from unim2ae.train.run_config import open_index
+    from unim2ae.train.run_config import open_index, select_keyframes
 
     index = index if index is not None else open_index(cfg.source)
-    split = cfg.source.split if split is None else split
-    keyframes = index.select(split) if split else index.keyframes
-    if len(keyframes) == 0:
-        raise ConfigError(f"{cfg.source.root}: no keyframes in split {split or '(all)'!r}")
-    return keyframes
+    return select_keyframes(index, cfg.source, split)
 
 
 def build_dataset(cfg: FinetuneRunConfig, train: bool = True, index=None, split: str | None = None):

@@ -29,7 +29,10 @@ class DataSource:
         version: table folder (``v1.0-mini``, ``v1.0-trainval`` …).
         split: official split name (``train``, ``mini_train`` …) or ``""`` for every keyframe.
         max_sweeps: sweeps indexed per keyframe (the pipeline uses ``data.num_sweeps`` of them).
-        cache_dir: index cache folder (``""``: next to the dataroot).
+        cache_dir: index cache folder (``""``: the user cache folder,
+            :func:`unim2ae.data.index_cache.default_cache_dir`).
+        skip_samples: a file of sample tokens to leave out (``--skip-bad-samples``; ``""``: none), one per line
+            (:mod:`unim2ae.data.sample_list`; ``check-data --bad-samples-out`` writes one).
     """
 
     root: str = ""
@@ -37,6 +40,7 @@ class DataSource:
     split: str = ""
     max_sweeps: int = 10
     cache_dir: str = ""
+    skip_samples: str = ""
 
 
 @dataclass(frozen=True)
@@ -133,14 +137,29 @@ def open_index(source: DataSource):
                                cache_dir=source.cache_dir or None)
 
 
+def select_keyframes(index, source: DataSource, split: str | None = None):
+    """The keyframes of ``split`` (default ``source.split``; ``""``: all) without ``source.skip_samples``.
+
+    Raises:
+        ConfigError: nothing is left.
+    """
+    from unim2ae.data.sample_list import read_sample_list
+
+    split = source.split if split is None else split
+    skip = read_sample_list(source.skip_samples) if source.skip_samples else ()
+    keyframes = index.select(split or None, skip=skip) if (split or skip) else index.keyframes
+    if len(keyframes) == 0:
+        raise ConfigError(f"{source.root}: no keyframes in split {split or '(all)'!r}"
+                          + (f" after leaving out the {len(skip)} samples of {source.skip_samples}" if skip else ""))
+    return keyframes
+
+
 def build_dataset(cfg: RunConfig, train: bool = True, index=None):
     """The :class:`~unim2ae.data.dataset.PretrainDataset` of the run (training augmentation when ``train``)."""
     from unim2ae.data.dataset import PretrainDataset
 
     index = index if index is not None else open_index(cfg.source)
-    keyframes = index.select(cfg.source.split) if cfg.source.split else index.keyframes
-    if len(keyframes) == 0:
-        raise ConfigError(f"{cfg.source.root}: no keyframes in split {cfg.source.split or '(all)'!r}")
+    keyframes = select_keyframes(index, cfg.source)
     return PretrainDataset(keyframes, cfg.data, cfg.model.lidar.grid, train=train, seed=cfg.train.seed)
 
 
