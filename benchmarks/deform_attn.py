@@ -5,12 +5,17 @@ Compares our ``deform_attn`` gather fast path against a port of the official MSD
 ``(z, y, x)`` grids, stacked samples times attention weights, output_proj). Both layers share the
 same projections and inputs; only the sampling core differs.
 
-Memory: each implementation runs in a fresh subprocess; we report the growth of the process's peak
-resident set size (``resource.getrusage(RUSAGE_SELF).ru_maxrss``) over one forward+backward, measured
-after the inputs and parameters are allocated (so it is the step's working memory, not the model).
+Memory: each implementation runs in a fresh subprocess; on the CPU we report the growth of the process's
+peak resident set size (``resource.getrusage(RUSAGE_SELF).ru_maxrss``) over one forward+backward, measured
+after the inputs and parameters are allocated (so it is the step's working memory, not the model); on CUDA
+``torch.cuda.max_memory_allocated(device)`` above what was allocated before the step.
+
+``--impl gather`` (default) times the eager gather path, ``--impl compiled`` the ``torch.compile`` one
+(its first step, the compile, is printed as ``ours_warmup_s``; the timed steps come after it).
 
     python benchmarks/deform_attn.py                 # 200x200x2 volumes, 20 000 queries (short)
     python benchmarks/deform_attn.py --full          # all 2*80 000 queries (the real MMIM layer)
+    python benchmarks/deform_attn.py --full --impl compiled --device cuda
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import time
 
 import torch
 import torch.nn.functional as F
+from timing import add_device_args, autocast, is_cuda, peak_mib, reset_peak, sync
 from torch import nn
 
 from unim2ae.ops.deform_attn import deform_attn, level_starts
@@ -32,9 +38,9 @@ from unim2ae.ops.deform_attn import deform_attn, level_starts
 class MSDA3DLayer(nn.Module):
     """Projections of an MSDA3D layer; ``core`` = ``"official"`` (grid_sample per level) or ``"ours"``."""
 
-    def __init__(self, dim: int, heads: int, levels: int, points: int, core: str):
+    def __init__(self, dim: int, heads: int, levels: int, points: int, core: str, ours: str = "gather"):
         super().__init__()
-        self.h, self.lv, self.k, self.core = heads, levels, points, core
+        self.h, self.lv, self.k, self.core, self.ours = heads, levels, points, core, ours
         self.value_proj = nn.Linear(dim, dim)
         self.offsets = nn.Linear(dim, heads * levels * points * 3)
         self.weights = nn.Linear(dim, heads * levels * points)
@@ -50,12 +56,12 @@ class MSDA3DLayer(nn.Module):
         value = self.value_proj(x).view(B, S, self.h, C // self.h)
         off = self.offsets(q).view(B, Q, self.h, self.lv, self.k, 3)
         attn = self.weights(q).view(B, Q, self.h, self.lv * self.k).softmax(-1).view(B, Q, self.h, self.lv, self.k)
-        norm = shapes_xyz.flip(1).to(x.dtype)  # (Z, Y, X): offsets are in voxels of each level
+        norm = shapes_xyz.flip(1).to(x.device, x.dtype)  # (Z, Y, X): offsets are in voxels of each level
         loc = ref_zyx[:, query_index, None, None, None, :] + off / norm[None, None, None, :, None, :]
         if self.core == "official":
             out = _official_core(value, shapes_xyz, loc, attn)
         else:
-            out = deform_attn(value, shapes_xyz, level_starts(shapes_xyz), loc, attn, impl="gather")
+            out = deform_attn(value, shapes_xyz, level_starts(shapes_xyz), loc, attn, impl=self.ours)
         return self.out_proj(out)
 
 
@@ -79,42 +85,55 @@ def _official_core(value, shapes_xyz, loc, attn):
 def _setup(args):
     torch.manual_seed(0)
     X, Y, Z = args.grid
-    shapes = torch.tensor([[X, Y, Z]] * 2)
+    shapes = torch.tensor([[X, Y, Z]] * 2)  # static level sizes stay on the host
     S = 2 * X * Y * Z
-    x = torch.randn(1, S, args.dim, requires_grad=True)
-    pos = torch.randn(1, S, args.dim)
+    dev = torch.device(args.device)
+    x = torch.randn(1, S, args.dim).to(dev).requires_grad_(True)
+    pos = torch.randn(1, S, args.dim).to(dev)
     ix, iy, iz = torch.meshgrid(torch.arange(X), torch.arange(Y), torch.arange(Z), indexing="ij")
     ref = torch.stack([(iz + 0.5) / Z, (iy + 0.5) / Y, (ix + 0.5) / X], -1).reshape(-1, 3)
-    ref = ref.repeat(2, 1)[None]
+    ref = ref.repeat(2, 1)[None].to(dev)
     n_q = S if args.full else min(S, args.queries)
-    query_index = torch.randperm(S)[:n_q].sort().values
+    query_index = torch.randperm(S)[:n_q].sort().values.to(dev)
     return shapes, x, pos, ref, query_index
 
 
 def _worker(args) -> dict:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    layer = MSDA3DLayer(args.dim, args.heads, 2, args.points, args.impl)
+    dev = torch.device(args.device)
+    layer = MSDA3DLayer(args.dim, args.heads, 2, args.points, args.worker, args.impl).to(dev)
     shapes, x, pos, ref, qi = _setup(args)
 
     def step():
-        out = layer(x, pos, ref, shapes, qi)
-        out.square().mean().backward()
+        with autocast(dev, args.amp):
+            out = layer(x, pos, ref, shapes, qi)
+        out.float().square().mean().backward()
         return out
 
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    out = step()  # first step in a fresh process: its peak RSS growth is the working memory
-    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base
+    cuda_base = reset_peak(dev)
+    sync(dev)
+    t0 = time.perf_counter()
+    out = step()  # first step in a fresh process: its peak growth is the working memory (and any compile)
+    sync(dev)
+    warmup = time.perf_counter() - t0
+    rss_growth = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024
+    peak = peak_mib(dev, cuda_base) if is_cuda(dev) else rss_growth
     times = []
     for _ in range(args.reps):
         layer.zero_grad(set_to_none=True)
         x.grad = None
+        sync(dev)
         t0 = time.perf_counter()
         step()
+        sync(dev)
         times.append(time.perf_counter() - t0)
     return {
         "seconds": sorted(times)[len(times) // 2],
-        "peak_mib": peak_kib / 1024,
+        "warmup_seconds": warmup,
+        "peak_mib": peak,
+        "grad_checksum": float(x.grad.double().abs().sum()),
         "checksum": float(out.detach().double().sum()),
         "queries": int(qi.numel()),
     }
@@ -130,21 +149,29 @@ def main() -> int:
     p.add_argument("--full", action="store_true", help="every token is a query (the real layer)")
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--threads", type=int, default=torch.get_num_threads())
-    p.add_argument("--impl", choices=["official", "ours"], help=argparse.SUPPRESS)
+    p.add_argument("--impl", choices=["gather", "compiled"], default="gather", help="our sampling core")
+    add_device_args(p)
+    p.add_argument("--worker", choices=["official", "ours"], help=argparse.SUPPRESS)
     args = p.parse_args()
-    if args.impl:
+    if args.worker:
         print(json.dumps(_worker(args)))
         return 0
     res = {}
     for impl in ("official", "ours"):
-        cmd = [sys.executable, __file__, "--impl", impl] + sys.argv[1:]
+        cmd = [sys.executable, __file__, "--worker", impl] + sys.argv[1:]
         done = subprocess.run(cmd, check=True, capture_output=True, text=True)
         res[impl] = json.loads(done.stdout.strip().splitlines()[-1])
     o, f = res["official"], res["ours"]
     if abs(o["checksum"] - f["checksum"]) > 1e-3 * max(1.0, abs(o["checksum"])):
         print(f"outputs differ: official {o['checksum']} vs ours {f['checksum']}", file=sys.stderr)
         return 1
-    print(f"grid: {'x'.join(map(str, args.grid))} x 2 levels, queries: {f['queries']}, threads: {args.threads}")
+    if abs(o["grad_checksum"] - f["grad_checksum"]) > 1e-3 * max(1.0, abs(o["grad_checksum"])):
+        print(f"input gradients differ: official {o['grad_checksum']} vs ours {f['grad_checksum']}", file=sys.stderr)
+        return 1
+    print(f"grid: {'x'.join(map(str, args.grid))} x 2 levels, queries: {f['queries']}, threads: {args.threads}, "
+          f"device: {args.device}, amp: {args.amp}, ours: {args.impl}")
+    print(f"official_warmup_s: {o['warmup_seconds']:.3f}")
+    print(f"ours_warmup_s: {f['warmup_seconds']:.3f}")
     print(f"official_seconds: {o['seconds']:.3f}")
     print(f"ours_seconds: {f['seconds']:.3f}")
     print(f"official_peak_mib: {o['peak_mib']:.1f}")
