@@ -60,8 +60,32 @@ def test_random_image_aug_ranges(cfg):
 
 
 def test_image_too_small_for_crop_is_a_clear_error():
-    with pytest.raises(ValueError, match="smaller than the 704x256 crop"):
-        sample_image_aug(DataConfig.paper(), (800, 450), None)
+    with pytest.raises(ValueError, match="lower than the 704x256 crop"):
+        sample_image_aug(DataConfig.paper(), (800, 450), None)  # 0.48 -> 384 x 216: too few rows
+
+
+def test_resize_narrower_than_the_crop_pads_black_on_the_right(real_index):
+    """The official U(0.38, 0.55): below 0.44 a 1600-px image is narrower than the 704-px crop; the crop starts at
+    its left edge and PIL pads the rest black -- ours (only the image part resampled) equals resize-then-crop."""
+    from dataclasses import replace
+
+    cfg = replace(DataConfig.paper(), resize_lim=(0.40, 0.40), rot_lim_deg=(0.0, 0.0))
+    aug = sample_image_aug(cfg, (1600, 900), np.random.default_rng(0))
+    assert aug.resize_dims == (640, 360) and aug.crop == (0, 104, 704, 360) and aug.out_size == (704, 256)
+    path = _front_jpeg(real_index)
+    for flip in (False, True):
+        a = ImageAug(aug.src_size, aug.resize_dims, aug.crop, flip)
+        ours = np.asarray(load_augmented_image(path, a, draft=False), dtype=np.int16)
+        drafted = np.asarray(load_augmented_image(path, a, draft=True), dtype=np.int16)
+        ref = np.asarray(reference_augmented_image(path, a), dtype=np.int16)
+        black = slice(0, 64) if flip else slice(640, 704)  # the flip moves the strip to the left
+        image = slice(64, 704) if flip else slice(0, 640)
+        for x in (ours, drafted, ref):
+            assert x.shape == (256, 704, 3) and not x[:, black].any() and x[:, image].mean() > 20
+        assert np.abs(ours - ref).max() <= 1  # rounding of the bicubic sums only
+    # the matrix still maps the original image: its right edge lands at column 640 of the output
+    m = ImageAug(aug.src_size, aug.resize_dims, aug.crop, False).matrix()
+    np.testing.assert_allclose((m @ np.array([1600.0, 500.0, 1.0, 1.0]))[0], 640.0, atol=1e-6)
 
 
 def test_config_for_smaller_source_images():

@@ -89,8 +89,11 @@ def sample_image_aug(cfg: DataConfig, src_size: tuple[int, int], rng: np.random.
 
     Args:
         src_size: ``(W0, H0)`` of the original image.
+    A resized image narrower than the crop is cropped from its left edge and padded black on the right
+    (the official ``ImageAug3D`` with ``r < 0.44`` of a 1600-px image: PIL's crop pads outside the image).
+
     Raises:
-        ValueError: the resized image is smaller than ``cfg.image_size``.
+        ValueError: the resized image is lower than ``cfg.image_size`` (the bottom crop needs its rows).
     """
     w0, h0 = src_size
     fh, fw = cfg.image_size
@@ -101,18 +104,18 @@ def sample_image_aug(cfg: DataConfig, src_size: tuple[int, int], rng: np.random.
         r = float(rng.uniform(*cfg.resize_lim))
         bot = float(rng.uniform(*cfg.bot_pct_lim))
     new_w, new_h = int(w0 * r), int(h0 * r)
-    if new_w < fw or new_h < fh:
+    if new_h < fh:
         raise ValueError(
-            f"resize {r:.3f} of a {w0}x{h0} image gives {new_w}x{new_h}, smaller than the {fw}x{fh} crop: "
+            f"resize {r:.3f} of a {w0}x{h0} image gives {new_w}x{new_h}, lower than the {fw}x{fh} crop: "
             "DataConfig.resize_lim / test_resize do not fit this image size"
         )
     y0 = int((1.0 - bot) * new_h) - fh
     rotation = 0.0
     if rng is None:
-        x0 = int((new_w - fw) / 2)
+        x0 = max(0, int((new_w - fw) / 2))
         flip = False
     else:
-        x0 = int(rng.uniform(0, new_w - fw))
+        x0 = int(rng.uniform(0, max(0, new_w - fw)))
         flip = bool(rng.random() < cfg.flip_prob)
         if cfg.rot_lim_deg != (0.0, 0.0):  # no draw otherwise: the other draws stay as without rotation
             rotation = float(rng.uniform(*cfg.rot_lim_deg))
@@ -136,7 +139,8 @@ def load_augmented_image(path: str | Path, aug: ImageAug, draft: bool = True):
     With ``draft`` the JPEG is decoded at 1/2, 1/4 or 1/8 size (DCT scaling) when that still
     covers the resize; the drafted image spans the original exactly (``box`` below), so the pixel
     mapping is the same as with a full decode. Only the cropped region is resampled (PIL's ``box``),
-    which equals resizing the whole image and cropping.
+    which equals resizing the whole image and cropping; columns of a crop beyond the resized image's
+    right edge are black (as PIL's crop pads them).
 
     Raises:
         DataError: missing, unreadable, corrupt or wrongly sized image.
@@ -157,8 +161,13 @@ def load_augmented_image(path: str | Path, aug: ImageAug, draft: bool = True):
     dx, dy = box[2] / w0, box[3] / h0
     sx, sy = aug.scale_xy
     x0, y0, x1, y1 = aug.crop
-    src = (x0 / sx * dx, y0 / sy * dy, x1 / sx * dx, y1 / sy * dy)
-    out = img.resize(aug.out_size, Image.Resampling.BICUBIC, box=src)
+    inside = min(x1, aug.resize_dims[0]) - x0  # output columns that come from the image
+    src = (x0 / sx * dx, y0 / sy * dy, (x0 + inside) / sx * dx, y1 / sy * dy)
+    out = img.resize((inside, y1 - y0), Image.Resampling.BICUBIC, box=src)
+    if inside < aug.out_size[0]:  # narrower than the crop: black strip on the right
+        canvas = Image.new("RGB", aug.out_size)
+        canvas.paste(out, (0, 0))
+        out = canvas
     if aug.flip:
         out = out.transpose(Image.Transpose.FLIP_LEFT_RIGHT)
     if aug.rotation != 0.0:

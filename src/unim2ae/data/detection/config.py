@@ -19,13 +19,11 @@ from unim2ae.data.detection.gt_database import OFFICIAL_SAMPLE_GROUPS
 def official_base() -> DataConfig:
     """The fine-tuning point and image loader (reference §2.2 steps 1-3, 6, 10, 13, 15): 9 sweeps drawn at
     random in training (the 9 most recent at test, §13.2), empty sweeps padded, 1 m close filter, points
-    strictly inside the range (no margin), image resize U(0.44, 0.55), test 0.48.
-
-    The official resize draws U(0.38, 0.55) and pads a black strip when the resized image is narrower
-    than the crop (reference §13.9); the project's image pipeline never crops outside the image, so the
-    lower bound is the smallest resize that covers the 704-px crop of a 1600-px image (0.44)."""
+    strictly inside the range (no margin), image resize U(0.38, 0.55), test 0.48. A resize below 0.44
+    makes a 1600-px image narrower than the 704-px crop: the crop starts at its left edge and the rest
+    is black, as the official PIL crop pads it (reference §13.9)."""
     return DataConfig(
-        resize_lim=(0.44, 0.55),
+        resize_lim=(0.38, 0.55),
         test_resize=0.48,
         num_sweeps=9,
         random_sweeps=True,
