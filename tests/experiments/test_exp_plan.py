@@ -19,16 +19,45 @@ def test_every_table_row_names_a_variant_and_a_budget_fraction():
             assert row.variant in VARIANTS and row.fraction in BUDGETS["full"].fractions
             assert len(row.marks) == len(t.layout), (t.name, row.label)
             assert set(row.paper) <= set(t.metrics)
+        rows = {(t.row_task(r), r.variant) for r in t.runnable_rows}
         for c in t.claims:
-            assert {c.better, c.worse} <= {r.variant for r in t.runnable_rows}, c.text
+            better_task, worse_task = t.claim_tasks(c)
+            assert {(better_task, c.better), (worse_task, c.worse)} <= rows, c.text
 
 
 def test_smoke_plan_shares_runs_between_tables():
     plan = make_plan(BUDGETS["smoke"], ALL_TABLES, seeds=1)
     # unim2ae is also the 75/70 masking row and the 2-z row; cl_bev is also the 1-z row; camera-only transfers nothing
     assert sorted(plan.pretrain) == sorted(set(VARIANTS) - {"scratch", "camera_only"})
-    assert len(plan.finetune) == len(set(plan.finetune)) == 12  # 10 variants + scratch at 100 %, + 2 at 20 %
+    # LiDAR detection: 10 variants + scratch at 100 %, + 2 at 20 %; fusion detection: scratch, UniM2AE (conv) and
+    # UniM2AE (MMIM); segmentation: scratch and UniM2AE (camera, conv), UniM2AE (MMIM)
+    assert len(plan.finetune) == len(set(plan.finetune)) == 12 + 3 + 5
     assert {j.fraction for j in plan.finetune} == {0.2, 1.0}
+    new = [j for j in plan.finetune if j.task != "detection"]
+    assert sorted((j.task, j.variant) for j in new) == sorted([
+        ("detection_fusion", "scratch"), ("detection_fusion", "unim2ae"), ("detection_mmim", "unim2ae"),
+        ("segmentation_camera", "scratch"), ("segmentation_camera", "unim2ae"), ("segmentation_fusion", "scratch"),
+        ("segmentation_fusion", "unim2ae"), ("segmentation_mmim", "unim2ae")])
+    assert all(j.fraction == 1.0 and j.seed == 0 for j in new)
+
+
+def test_fusion_detection_plans_its_stage1_run_first():
+    from unim2ae.experiments.runner import FinetuneJob, stage1_job
+
+    plan = make_plan(BUDGETS["smoke"], ("detection_fusion",), seeds=2)
+    assert plan.pretrain == ("unim2ae",)
+    order = {j: k for k, j in enumerate(plan.finetune)}
+    fusion = [j for j in plan.finetune if j.task != "detection"]
+    assert len(fusion) == 3 * 2 and len(plan.finetune) == 5 * 2  # + the LiDAR detectors of scratch and UniM2AE
+    for j in fusion:
+        first = stage1_job(j)
+        assert first == FinetuneJob("detection", j.variant, j.fraction, j.seed) and order[first] < order[j]
+    assert stage1_job(FinetuneJob("detection_fusion", "camera_only", 1.0, 0)).variant == "scratch"
+    assert stage1_job(FinetuneJob("segmentation_fusion", "unim2ae", 1.0, 0)) is None
+    # a camera-only segmentation table needs only the one pre-training that has a camera encoder
+    seg = make_plan(BUDGETS["full"], ("segmentation",), seeds=1)
+    assert seg.pretrain == ("unim2ae",) and {j.task for j in seg.finetune} == {
+        "segmentation_camera", "segmentation_fusion", "segmentation_mmim"}
 
 
 def test_cpu_default_plan_is_seeds_times_fractions():

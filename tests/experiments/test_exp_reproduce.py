@@ -38,17 +38,43 @@ def test_smoke_reports_every_table_from_complete_rows(smoke):
             assert c.text in text
     assert "budget: **smoke**" in text and "seeds: 1" in text and "wall time" in text
     assert "n/a: no LiDAR encoder" in text  # camera-only pre-training cannot feed the LiDAR detector
-    for png in ("data_efficiency.png", "curves_detection.png", "curves_pretrain.png"):
+    for png in ("data_efficiency.png", "curves_detection.png", "curves_pretrain.png", "curves_detection_fusion.png",
+                "curves_segmentation.png"):
         assert (smoke / png).stat().st_size > 5_000 and f"]({png})" in text
     with open(smoke / "results.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 12
+    assert len(rows) == 20
+    by_task = {}
     for r in rows:
-        assert r["task"] == "detection" and r["seed"] == "0" and float(r["fraction"]) in (0.2, 1.0)
-        for m in TASKS["detection"].metrics:
+        by_task.setdefault(r["task"], []).append(r["variant"])
+        assert r["seed"] == "0" and float(r["fraction"]) in (0.2, 1.0)
+        for m in TASKS[r["task"]].metrics:
             assert r[m] != "" and 0.0 <= float(r[m]) <= 100.0, (r["run"], m)
         assert int(r["finetune_steps"]) == 1
         assert int(r["pretrain_steps"]) == (0 if r["variant"] == "scratch" else 1)
+    assert len(by_task["detection"]) == 12
+    for task, variants in (("detection_fusion", ["scratch", "unim2ae"]), ("detection_mmim", ["unim2ae"]),
+                           ("segmentation_camera", ["scratch", "unim2ae"]),
+                           ("segmentation_fusion", ["scratch", "unim2ae"]), ("segmentation_mmim", ["unim2ae"])):
+        assert sorted(by_task[task]) == variants, task
+    # every row of the new tables has a number in each metric cell (none left as a dash)
+    for t in (TABLES["detection_fusion"], TABLES["segmentation"]):
+        section = text.split(f"### {t.title}")[1].split("Claims")[0]
+        for row in t.rows:
+            line = next(s for s in section.splitlines() if s.startswith(f"| {' | '.join(row.marks)} |"))
+            assert "\u2014 /" not in line and line.rstrip().endswith("| 1 |"), line
+    # the fusion detectors started from their stage-1 LiDAR detector and (UniM2AE) the export's camera encoder
+    import json
+
+    init = json.loads((smoke / "detection_fusion/unim2ae/f100/seed0/init.json").read_text())
+    assert set(init) == {"stage1", "encoders"}
+    assert init["stage1"]["source"].endswith("detection/unim2ae/f100/seed0")
+    assert init["encoders"]["loaded"] and all(k.startswith("camera.") for k in init["encoders"]["loaded"])
+    mmim = json.loads((smoke / "detection_mmim/unim2ae/f100/seed0/init.json").read_text())
+    assert any(k.startswith("mmim.") for k in mmim["encoders"]["loaded"])
+    assert set(json.loads((smoke / "detection_fusion/scratch/f100/seed0/init.json").read_text())) == {"stage1"}
+    seg = json.loads((smoke / "segmentation_camera/unim2ae/f100/seed0/init.json").read_text())
+    assert seg["encoders"]["loaded"] and all(k.startswith("camera.") for k in seg["encoders"]["loaded"])
     # the claims are computed (one seed: never a verdict)
     assert "not enough seeds" in text and "holds," not in text
     # the frozen probe: the random encoder and every pre-training with a LiDAR encoder, both probe kinds
@@ -72,7 +98,7 @@ def test_smoke_rerun_skips_every_finished_run(smoke):
     outcome = reproduce("smoke", smoke, log=lambda _: None)
     assert outcome.actions and {state for _, state in outcome.actions} == {"complete"}
     assert _metrics_files(smoke) == before  # no new step anywhere
-    assert len(outcome.rows) == 12 and outcome.commands == ()
+    assert len(outcome.rows) == 20 and outcome.commands == ()
 
 
 @pytest.mark.slow

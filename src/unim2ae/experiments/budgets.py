@@ -85,7 +85,8 @@ class Budget:
         return not self.torchrun
 
 
-ALL_TABLES = ("detection", "data_efficiency", "module_ablation", "masking_ratio", "z_layers")
+ALL_TABLES = ("detection", "data_efficiency", "module_ablation", "masking_ratio", "z_layers", "detection_fusion",
+              "segmentation")
 
 SMOKE_WORLD = World(train_scenes=1, val_scenes=1, samples_per_scene=3, train_seed=14_001, val_seed=14_002)
 CPU_WORLD = World(train_scenes=6, val_scenes=2, samples_per_scene=8, train_seed=14_101, val_seed=14_102)

@@ -67,7 +67,8 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
             curves["pretrain"][name] = training_records(rep.pretrain_dir(name))
     for t in plan.tables:
         curves[t.name] = {j.rel_dir: training_records(rep.finetune_dir(j)) for j in plan.finetune
-                          if any(r.variant == j.variant and abs(r.fraction - j.fraction) < 1e-9 for r in t.rows)
+                          if any(t.row_task(r) == j.task and r.variant == j.variant
+                                 and abs(r.fraction - j.fraction) < 1e-9 for r in t.rows)
                           and (rep.finetune_dir(j) / "metrics.jsonl").is_file()}
     data_text = (f"synthetic world: train {train.root}, held-out val {val.root} ({len(val.scenes)} scenes)"
                  if budget.world else f"nuScenes {train.root} ({train.version}): {train.split} -> {val.split}")

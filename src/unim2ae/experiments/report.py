@@ -4,13 +4,14 @@ one line per claim, the data-efficiency curve and the training curves as PNGs)."
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from unim2ae.experiments.budgets import Budget
 from unim2ae.experiments.claims import judge, judge_differences
-from unim2ae.experiments.tables import Row, Table
+from unim2ae.experiments.tables import Claim, Row, Table
 from unim2ae.experiments.variants import variant
 
 ID_COLUMNS = ("run", "task", "variant", "fraction", "seed", "pretrain_steps", "finetune_steps", "finetune_s",
@@ -72,7 +73,10 @@ def _cell(vals: Sequence[float]) -> str:
 
 
 def _metric_header(m: str) -> str:
-    return m[3:].replace("_", " ") if m.startswith("AP_") else m
+    for prefix in ("AP_", "IoU_"):
+        if m.startswith(prefix):
+            return m[len(prefix):].replace("_", " ")
+    return m
 
 
 def render_table(table: Table, rows: Sequence[dict], budget: Budget) -> str:
@@ -91,13 +95,25 @@ def _row_cells(table: Table, row: Row, rows: Sequence[dict], budget: Budget) -> 
         return [f"n/a / {p}" for p in paper] + [f"n/a: {row.not_applicable}"]
     if not any(abs(row.fraction - f) < 1e-9 for f in budget.fractions):
         return [f"\u2014 / {p}" for p in paper] + ["not run at this budget"]
-    ours = [values(rows, table.task, row.variant, row.fraction, m) for m in table.metrics]
+    ours = [values(rows, table.row_task(row), row.variant, row.fraction, m) for m in table.metrics]
     n = max((len(v) for v in ours), default=0)
     return [f"{_cell(v)} / {p}" for v, p in zip(ours, paper)] + [str(n)]
 
 
+def claim_verdict(table: Table, claim: Claim, rows: Sequence[dict]):
+    """The verdict on ``claim``; a claim across two tasks pairs the rows of ``better_task`` and ``worse_task`` by
+    seed (each row keyed ``task/variant`` under one pseudo-task)."""
+    better_task, worse_task = table.claim_tasks(claim)
+    if better_task == worse_task:
+        return judge(claim, rows, better_task)
+    keyed = [{**r, "task": "*", "variant": f"{r['task']}/{r['variant']}"} for r in rows
+             if r.get("task") in (better_task, worse_task)]
+    paired = dataclasses.replace(claim, better=f"{better_task}/{claim.better}", worse=f"{worse_task}/{claim.worse}")
+    return dataclasses.replace(judge(paired, keyed, "*"), claim=claim)
+
+
 def claim_lines(table: Table, rows: Sequence[dict]) -> list[str]:
-    return [f"- {judge(c, rows, table.task).line}" for c in table.claims]
+    return [f"- {claim_verdict(table, c, rows).line}" for c in table.claims]
 
 
 def render_probes(probes: Sequence, budget: Budget) -> str:
@@ -210,7 +226,7 @@ def write_report(out: Path, budget: Budget, tables: Sequence[Table], rows: Seque
         f"- data: {data}",
         f"- seeds: {seeds} fine-tuning seeds (0..{seeds - 1}, none selected); one pre-training per variant",
         f"- wall time of this invocation: {wall_s:.0f} s; fine-tuning compute in results.csv: {train_s:.0f} s",
-        "- numbers: percent (mAP, NDS, AP, TP errors x 100) on the held-out scenes, mean \u00b1 std over seeds; "
+        "- numbers: percent (mAP, NDS, AP, TP errors, IoU x 100) on the held-out scenes, mean \u00b1 std over seeds; "
         "paper numbers are nuScenes val at the paper's scale, so only the directions compare.", "",
     ]
     if pending:

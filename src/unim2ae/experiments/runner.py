@@ -59,8 +59,17 @@ class Plan:
     finetune: tuple[FinetuneJob, ...]
 
 
+def stage1_job(job: FinetuneJob) -> FinetuneJob | None:
+    """The run ``job`` starts from (two-stage fusion detection: the LiDAR-only detector), or None."""
+    task = TASKS[job.task]
+    if not task.stage1_task:
+        return None
+    return FinetuneJob(task.stage1_task, task.stage1_variant(variant(job.variant)), job.fraction, job.seed)
+
+
 def make_plan(budget: Budget, tables: Sequence[str], seeds: int) -> Plan:
-    """The runs of ``tables`` at this budget: each runnable row at each budget fraction, seeds ``0..seeds-1``."""
+    """The runs of ``tables`` at this budget: each runnable row at each budget fraction, seeds ``0..seeds-1``;
+    a job's stage-1 run comes before it."""
     chosen = tuple(TABLES[t] for t in tables)
     jobs: dict[FinetuneJob, None] = {}
     for t in chosen:
@@ -68,7 +77,11 @@ def make_plan(budget: Budget, tables: Sequence[str], seeds: int) -> Plan:
             if not any(abs(row.fraction - f) < 1e-9 for f in budget.fractions):
                 continue
             for s in range(seeds):
-                jobs[FinetuneJob(t.task, row.variant, row.fraction, s)] = None
+                job = FinetuneJob(t.row_task(row), row.variant, row.fraction, s)
+                first = stage1_job(job)
+                if first is not None:
+                    jobs[first] = None
+                jobs[job] = None
     pre = {j.variant: None for j in jobs if variant(j.variant).pretrained}
     return Plan(chosen, tuple(pre), tuple(jobs))
 
@@ -199,12 +212,14 @@ class Reproduction:
     def ensure_finetune(self, job: FinetuneJob) -> dict[str, float] | None:
         """Fine-tune (skip / resume / start) and evaluate ``job``; its metrics, or None if not run here."""
         b, task, v = self.budget, TASKS[job.task], variant(job.variant)
-        init = str(self.export_path(job.variant).resolve()) if v.pretrained else ""
+        init = str(self.export_path(job.variant).resolve()) if v.pretrained and task.loads_export(v) else ""
+        first = stage1_job(job)
+        stage1 = str(self.finetune_dir(first).resolve()) if first is not None else ""
         run = self.finetune_dir(job)
         new = task.finetune_args(train=self.train, preset=b.base_preset, init=init, fraction=job.fraction,
-                                 seed=job.seed, gt_database=self.gt_database)
+                                 seed=job.seed, gt_database=self.gt_database, **({"stage1": stage1} if stage1 else {}))
         new += [*(["--batch-size", str(b.batch_size)] if b.batch_size else []),
-                *(f"--{o}" for o in b.finetune_overrides), "--train.progress=false"]
+                *(f"--{o}" for o in b.finetune_overrides if task.keeps_override(o)), "--train.progress=false"]
         state = self._train("finetune", run, new, self._length(b.finetune_steps, b.finetune_epochs), b.finetune_steps)
         eval_dir = run / "eval"
         if state != "complete" and not b.in_process:  # the commands go on to evaluate the run they train

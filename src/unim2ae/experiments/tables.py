@@ -1,23 +1,29 @@
 """The paper's tables as data: rows (a variant fine-tuned at a label fraction), the paper's numbers, the claims.
 
 Implemented: the LiDAR-only detection tables (task ``detection``: TransFusion-L-SST fine-tuned from each
-variant's LiDAR encoder). The paper's module-ablation, masking-ratio and z-layer tables are fusion (C+L)
+variant's LiDAR encoder), fusion detection (tasks ``detection_fusion`` / ``detection_mmim``: BEVFusion-SST with
+the conv or the MMIM fuser) and BEV map segmentation (``segmentation_camera`` / ``segmentation_fusion`` /
+``segmentation_mmim``). The paper's module-ablation, masking-ratio and z-layer tables are fusion (C+L)
 detection results; here they are measured with the LiDAR-only detector (only the LiDAR encoder transfers,
-but each row is still its own pre-training), so only their directions compare. Fusion detection and BEV
-segmentation join :data:`TABLES` when their fine-tuning lands.
+but each row is still its own pre-training), so only their directions compare.
 
-Paper numbers are in percent (mAP, NDS, AP, TP errors x 100), as the paper prints them.
+A row's ``task`` (default: its table's) lets one table hold the paper's rows of several models (the MMIM row of
+the fusion tables is another detector than the conv rows); a claim names the task of each side the same way.
+
+Paper numbers are in percent (mAP, NDS, AP, TP errors, IoU x 100), as the paper prints them.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from unim2ae.data.segmentation.rasters import SEG_CLASSES
 from unim2ae.downstream.detection.classes import DETECTION_CLASSES
 
 CLASS_SHORT = ("Car", "Truck", "C.V.", "Bus", "Trailer", "Barrier", "Motor", "Bike", "Ped.", "T.C.")
 TP_METRICS = ("mATE", "mASE", "mAOE", "mAVE", "mAAE")
 CLASS_METRICS = tuple(f"AP_{c}" for c in DETECTION_CLASSES)
+SEG_CLASS_METRICS = tuple(f"IoU_{c}" for c in SEG_CLASSES)  # IoU@max per class (percent)
 
 
 @dataclass(frozen=True)
@@ -28,6 +34,7 @@ class Row:
         marks: the paper's layout cells left of the metrics (checkmarks, masking ratios, z layers).
         paper: metric -> the paper's number (percent); missing = the paper has none.
         not_applicable: why this row cannot be measured on this task (e.g. nothing transfers); ``""`` = run it.
+        task: the downstream task of this row (``""``: the table's).
     """
 
     label: str
@@ -36,17 +43,21 @@ class Row:
     marks: tuple[str, ...] = ()
     paper: dict[str, float] = field(default_factory=dict)
     not_applicable: str = ""
+    task: str = ""
 
 
 @dataclass(frozen=True)
 class Claim:
-    """``better`` > ``worse`` on ``metric`` at ``fraction`` (paired by fine-tuning seed)."""
+    """``better`` > ``worse`` on ``metric`` at ``fraction`` (paired by fine-tuning seed); ``better_task`` /
+    ``worse_task`` the task of each side (``""``: the table's)."""
 
     text: str
     better: str
     worse: str
     metric: str = "NDS"
     fraction: float = 1.0
+    better_task: str = ""
+    worse_task: str = ""
 
 
 @dataclass(frozen=True)
@@ -63,6 +74,13 @@ class Table:
     @property
     def runnable_rows(self) -> tuple[Row, ...]:
         return tuple(r for r in self.rows if not r.not_applicable)
+
+    def row_task(self, row: Row) -> str:
+        return row.task or self.task
+
+    def claim_tasks(self, claim: Claim) -> tuple[str, str]:
+        """The tasks of the ``better`` and the ``worse`` side of ``claim``."""
+        return claim.better_task or self.task, claim.worse_task or self.task
 
 
 def _paper(names: tuple[str, ...], values: tuple[float, ...]) -> dict[str, float]:
@@ -194,7 +212,73 @@ Z_LAYERS = Table(
     claims=(Claim("2 z layers > 1 (BEV) (NDS)", "unim2ae", "cl_bev"),),
 )
 
-TABLES: dict[str, Table] = {t.name: t for t in (DETECTION, DATA_EFFICIENCY, MODULE_ABLATION, MASKING_RATIO, Z_LAYERS)}
+# --------------------------------------------------------------------------- Table 1 (C+L rows)
+_DET = ("NDS", "mAP", *TP_METRICS)
+_FUSION_NOTE = ("BEVFusion-SST (conv fuser) and, for the \u2020 row, the detector with the MMIM fuser. Both follow the "
+                "two-stage recipe (official convert_stage2): stage 1 is this variant's LiDAR-only detector of the "
+                "detection table (same fraction and seed), stage 2 adds the camera branch: scratch = a random Swin, "
+                "UniM2AE = the pre-trained Swin (and MMIM). 100 % labels.")
+DETECTION_FUSION = Table(
+    name="detection_fusion",
+    title="3-D detection, camera + LiDAR (paper Table: nuScenes val, C+L rows)",
+    task="detection_fusion",
+    note=_FUSION_NOTE,
+    layout=("Method",),
+    metrics=_DET,
+    rows=(
+        Row("BEVFusion-SST", "scratch", marks=("BEVFusion-SST",),
+            paper=_paper(_DET, (71.5, 68.2, 27.8, 25.3, 30.2, 23.6, 18.9))),
+        Row("+UniM2AE", "unim2ae", marks=("BEVFusion-SST+UniM2AE",),
+            paper=_paper(_DET, (71.9, 68.4, 27.2, 25.2, 28.8, 23.2, 18.7))),
+        Row("+UniM2AE\u2020 (MMIM)", "unim2ae", marks=("BEVFusion-SST+UniM2AE\u2020",), task="detection_mmim",
+            paper=_paper(_DET, (72.7, 69.7, 26.9, 25.2, 27.3, 23.2, 18.9))),
+    ),
+    claims=(
+        Claim("UniM2AE > scratch, BEVFusion-SST (NDS)", "unim2ae", "scratch", "NDS"),
+        Claim("UniM2AE > scratch, BEVFusion-SST (mAP)", "unim2ae", "scratch", "mAP"),
+        Claim("UniM2AE\u2020 (pre-trained MMIM) > BEVFusion-SST scratch (NDS)", "unim2ae", "scratch", "NDS",
+              better_task="detection_mmim"),
+        Claim("UniM2AE\u2020 (pre-trained MMIM) > UniM2AE with the conv fuser (NDS)", "unim2ae", "unim2ae", "NDS",
+              better_task="detection_mmim"),
+    ),
+)
+
+# --------------------------------------------------------------------------- BEV map segmentation
+_SEG = (*SEG_CLASS_METRICS, "mIoU")
+SEGMENTATION = Table(
+    name="segmentation",
+    title="BEV map segmentation (paper Table: nuScenes val, BEV map segmentation)",
+    task="segmentation_camera",
+    note="IoU (%) at the best threshold per class (0.35 ... 0.65, chosen on the evaluated scenes, as official), "
+         "pooled over every cell of the held-out keyframes; mIoU their mean. Camera rows: BEVFusion (camera only) "
+         "from scratch vs the pre-trained Swin (UniM2AE-C); C+L rows: BEVFusion-SST (conv fuser) from scratch vs "
+         "the pre-trained Swin and LiDAR encoder, and the \u2020 row with the MMIM fuser and the pre-trained MMIM. "
+         "100 % labels.",
+    layout=("Method", "Modality"),
+    metrics=_SEG,
+    rows=(
+        Row("BEVFusion-C", "scratch", marks=("BEVFusion-C", "C"),
+            paper=_paper(_SEG, (78.2, 48.0, 53.5, 40.4, 45.3, 41.7, 51.2))),
+        Row("+UniM2AE-C", "unim2ae", marks=("BEVFusion-C+UniM2AE-C", "C"),
+            paper=_paper(_SEG, (79.5, 50.5, 54.9, 42.4, 47.3, 42.9, 52.9))),
+        Row("BEVFusion-SST", "scratch", marks=("BEVFusion-SST", "C+L"), task="segmentation_fusion",
+            paper=_paper(_SEG, (84.9, 59.2, 66.3, 48.7, 56.0, 52.7, 61.3))),
+        Row("+UniM2AE", "unim2ae", marks=("BEVFusion-SST+UniM2AE", "C+L"), task="segmentation_fusion",
+            paper=_paper(_SEG, (85.1, 59.7, 66.6, 48.7, 56.0, 52.6, 61.4))),
+        Row("+UniM2AE\u2020 (MMIM)", "unim2ae", marks=("BEVFusion-SST+UniM2AE\u2020", "C+L"), task="segmentation_mmim",
+            paper=_paper(_SEG, (88.7, 67.4, 72.9, 59.0, 59.0, 59.7, 67.8))),
+    ),
+    claims=(
+        Claim("UniM2AE-C > scratch, camera only (mIoU)", "unim2ae", "scratch", "mIoU"),
+        Claim("UniM2AE > scratch, BEVFusion-SST (mIoU)", "unim2ae", "scratch", "mIoU",
+              better_task="segmentation_fusion", worse_task="segmentation_fusion"),
+        Claim("UniM2AE\u2020 (pre-trained MMIM) > BEVFusion-SST scratch (mIoU)", "unim2ae", "scratch", "mIoU",
+              better_task="segmentation_mmim", worse_task="segmentation_fusion"),
+    ),
+)
+
+TABLES: dict[str, Table] = {t.name: t for t in (DETECTION, DATA_EFFICIENCY, MODULE_ABLATION, MASKING_RATIO, Z_LAYERS,
+                                                DETECTION_FUSION, SEGMENTATION)}
 
 
 def table(name: str) -> Table:
