@@ -40,7 +40,8 @@ def test_counter_counts_each_kind_once_and_restores_torch():
     assert c.by_name == {"Tensor.item": 1, "Tensor.tolist": 1, "Tensor.__bool__": 1, "Tensor[mask]": 1,
                          "Tensor.unique": 1, "torch.nonzero": 1, "torch.where(cond)": 1,
                          "Tensor.repeat_interleave": 1, "Tensor.cpu": 1}
-    assert c.total == 9 and all("test_sync_count.py" not in k or "@" in k for k in c.by_site)
+    assert c.total == 9 and sum(c.by_site.values()) == 9
+    assert all(k.endswith("@ <outside>") for k in c.by_site)  # called from a test, not from unim2ae
     assert {name: getattr(torch.Tensor, name) for name in before} == before
     assert "__bool__" not in vars(torch.Tensor)  # an inherited method is removed again, not shadowed
 
