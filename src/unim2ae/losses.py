@@ -7,6 +7,7 @@ without a term, is an error (the official code's ``.get(key, 0)`` silently dropp
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 
 import torch
@@ -32,7 +33,7 @@ def weighted_sum(terms: Mapping[str, torch.Tensor], weights: Mapping[str, float]
         t, w = terms[name], float(weights[name])
         if t.dim() != 0:
             raise ValueError(f"weighted_sum: term {name!r} is not a scalar (shape {tuple(t.shape)})")
-        if not torch.isfinite(torch.tensor(w)):
+        if not math.isfinite(w):
             raise ValueError(f"weighted_sum: weight of {name!r} is {w}")
         part = t.float() * w
         total = part if total is None else total + part

@@ -41,6 +41,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset
 
 from unim2ae.data.batch import collate
+from unim2ae.geometry.precision import native_bf16
 from unim2ae.train import checkpoint as ckpt
 from unim2ae.train.config import TrainConfig
 from unim2ae.train.distributed import (
@@ -104,7 +105,8 @@ class Amp:
 
 
 def resolve_amp(mode: str, device: torch.device) -> Amp:
-    """``auto``: bf16 on a GPU that supports it, fp16 + GradScaler on one that does not, fp32 on CPU.
+    """``auto``: bf16 on a GPU that supports it natively (compute capability >= 8.0; pre-Ampere GPUs report
+    ``is_bf16_supported()`` by slow emulation), fp16 + GradScaler on one that does not, fp32 on CPU.
 
     Asked for explicitly, both work on the CPU too: ``bf16`` without a scaler, ``fp16`` with
     ``torch.amp.GradScaler("cpu")`` (torch >= 2.3; slow: CPU fp16 kernels are few)."""
@@ -112,7 +114,7 @@ def resolve_amp(mode: str, device: torch.device) -> Amp:
         raise ValueError(f"train.amp: unknown mode {mode!r}; use auto, bf16, fp16 or off")
     if mode == "off" or (mode == "auto" and device.type != "cuda"):
         return Amp(None, False)
-    if mode == "bf16" or (mode == "auto" and torch.cuda.is_bf16_supported()):
+    if mode == "bf16" or (mode == "auto" and native_bf16(device)):
         return Amp(torch.bfloat16, False)
     return Amp(torch.float16, True)
 
