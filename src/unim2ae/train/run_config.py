@@ -160,7 +160,8 @@ def build_dataset(cfg: RunConfig, train: bool = True, index=None):
 
     index = index if index is not None else open_index(cfg.source)
     keyframes = select_keyframes(index, cfg.source)
-    return PretrainDataset(keyframes, cfg.data, cfg.model.lidar.grid, train=train, seed=cfg.train.seed)
+    return PretrainDataset(keyframes, cfg.data, cfg.model.lidar.grid, train=train, seed=cfg.train.seed,
+                           modalities=cfg.model.modalities)
 
 
 def source_width(index) -> int:
