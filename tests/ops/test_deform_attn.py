@@ -173,3 +173,13 @@ def test_compiled_path_code_matches_reference_and_falls_back_without_a_compiler(
     assert deform_attn_compiled.compile_failed()
     for r, g in zip(*grads):
         torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-5)
+
+
+def test_auto_impl_takes_gather_only_for_large_cpu_calls():
+    from unim2ae.ops.deform_attn import AUTO_GATHER_BYTES, auto_impl
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    full_mmim = 1 * 160_000 * 8 * 2 * 4 * 24 * 4  # B Q H Lv K Dh fp32: the paper MMIM layer's sampled values
+    assert full_mmim >= AUTO_GATHER_BYTES and auto_impl(cpu, full_mmim) == "gather"
+    assert auto_impl(cpu, 2 * 2048 * 4 * 2 * 4 * 8 * 4) == "reference"  # a tiny-preset layer: grid_sample
+    assert auto_impl(cuda, full_mmim) == "reference"

@@ -27,9 +27,10 @@ Two implementations, same signature, selected by ``impl`` in :func:`deform_attn`
   Nothing ``[B*H, Dh, Q, K]``-sized is kept, so memory stays flat in ``Q`` (about 1/3 of the official
   layer at the MMIM size).
 
-``impl="auto"`` (:func:`auto_impl`): ``"gather"`` on the CPU (measured, docs/performance.md);
-``"reference"`` (``grid_sample``, a native CUDA kernel) on any other device until
-``benchmarks/gpu_check.py`` measures the gather path there.
+``impl="auto"`` (:func:`auto_impl`): ``"gather"`` on the CPU for large calls (the paper MMIM layer: the memory
+win, at about the speed of ``grid_sample``), ``"reference"`` for small ones (``grid_sample`` is about 3x faster at
+the tiny sizes; measured, docs/performance.md) and on any other device (``grid_sample`` is a native CUDA kernel)
+until ``benchmarks/gpu_check.py`` measures the gather path there.
 """
 
 from __future__ import annotations
@@ -380,16 +381,18 @@ def deform_attn(
 ) -> torch.Tensor:
     """Multi-level deformable attention sampling; ``impl`` picks the implementation (the one place).
 
-    ``"auto"`` decides by device (:func:`auto_impl`): ``"gather"`` on the CPU, where
-    ``benchmarks/deform_attn.py`` shows it as fast as ``grid_sample`` with a third of its memory at the MMIM
-    size (docs/fusion.md); the ``grid_sample`` reference elsewhere until a GPU benchmark shows otherwise.
+    ``"auto"`` decides by device and size (:func:`auto_impl`): on the CPU ``"gather"`` when the reference would
+    materialise at least :data:`AUTO_GATHER_BYTES` of sampled values (it is then about as fast as ``grid_sample``
+    with a third of its memory, docs/performance.md), else the ``grid_sample`` reference (about 3x faster at
+    the tiny preset's sizes); the reference on any other device until a GPU benchmark shows otherwise.
     The sampling runs in fp32 whatever autocast says (locations and interpolation weights: in bf16 a
     200-cell axis steps a whole cell); the result has the promoted dtype of ``value`` and the locations.
     Shapes as in :func:`deform_attn_reference` (``spatial_shapes`` a tuple or a CPU tensor); returns
     ``(B, Q, H * Dh)``.
     """
     if impl == "auto":
-        impl = auto_impl(value.device)
+        B, Q, H, Lv, K = sampling_locations.shape[:5]
+        impl = auto_impl(value.device, B * Q * H * Lv * K * value.shape[-1] * value.element_size())
     if impl not in ("reference", "gather", "compiled"):
         raise ValueError(f"deform_attn: unknown impl {impl!r}; use 'auto', 'reference', 'gather' or 'compiled'")
     fn = {"reference": deform_attn_reference, "gather": deform_attn_gather, "compiled": _compiled}[impl]
@@ -397,9 +400,16 @@ def deform_attn(
         return fn(value, spatial_shapes, level_start, sampling_locations, attention_weights)
 
 
-def auto_impl(device: torch.device) -> str:
-    """The implementation ``impl="auto"`` picks on ``device``: measured ahead on the CPU only."""
-    return "gather" if device.type == "cpu" else "reference"
+# the size of the reference's sampled values (B, Q, H, Lv, K, Dh) from which ``auto`` takes the gather path on the
+# CPU: the MMIM layer of the paper preset (~1 GB) is above it, the tiny preset's layers (a few MB) far below
+AUTO_GATHER_BYTES = 256 * 2**20
+
+
+def auto_impl(device: torch.device, sampled_bytes: int = AUTO_GATHER_BYTES) -> str:
+    """The implementation ``impl="auto"`` picks on ``device`` for a call whose reference would materialise
+    ``sampled_bytes`` of sampled values: ``"gather"`` on the CPU from :data:`AUTO_GATHER_BYTES` up (memory),
+    else ``"reference"`` (``grid_sample`` is faster on small problems, and native on accelerators)."""
+    return "gather" if device.type == "cpu" and sampled_bytes >= AUTO_GATHER_BYTES else "reference"
 
 
 @functools.lru_cache(maxsize=256)
