@@ -49,8 +49,11 @@ def test_a_killed_rank_stops_the_other_and_two_gloo_processes_resume_to_one_proc
         proc.kill()
         raise AssertionError("the surviving rank hung after its peer was killed") from None
     assert proc.returncode != 0
-    # rank 0 says what happened (torchrun then reports the failed group and exits non-zero)
-    assert "another process of the run died or stopped answering" in out, out[-3000:]
+    # a clear message either way: rank 0 says what happened when its collective fails first; when torchrun's
+    # monitor sees the dead child first it stops rank 0 itself (SIGTERM) and names rank 1's SIGKILL as the cause
+    own = "another process of the run died or stopped answering" in out
+    by_torchrun = "Root Cause" in out and "Signal 9 (SIGKILL)" in out and "rank      : 1" in out
+    assert own or by_torchrun, out[-3000:]
     assert [p.name for p in list_checkpoints(run / "checkpoints")] == ["step_00000002"]
 
     done = subprocess.run([*cmd, "--resume"], env=env, capture_output=True, text=True, timeout=120)
