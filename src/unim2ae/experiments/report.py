@@ -136,6 +136,7 @@ def render_probes(probes: Sequence, budget: Budget) -> str:
             cells.append(f"{_cell([p.val_iou for p in sel])} ({mean_std([p.train_iou for p in sel])[0]:.1f})")
         seeds = len({p.seed for p in probes if p.variant == name})
         lines.append(f"| {variant(name).label} | " + " | ".join(cells) + f" | {seeds} |")
+    lines.append("")
     for name in (n for n in names if n != "scratch" and "scratch" in names):
         for k in PROBES:
             ours = {p.seed: p.val_iou for p in probes if p.variant == name and p.probe == k}
@@ -219,13 +220,18 @@ def write_report(out: Path, budget: Budget, tables: Sequence[Table], rows: Seque
         "# unim2ae reproduce: does pre-training help?", "",
         f"- budget: **{budget.name}** ({'; '.join(budget.notes)})",
         f"- preset: {budget.preset} (real preset {budget.base_preset}"
-        + (f"; overrides {', '.join(budget.pretrain_overrides)}" if budget.pretrain_overrides else "") + ")",
+        + (f"; pre-training overrides {', '.join(budget.pretrain_overrides)}" if budget.pretrain_overrides else "")
+        + (f"; fine-tuning overrides {', '.join(budget.finetune_overrides)}" if budget.finetune_overrides else "")
+        + ")",
+        *([f"- detection evaluated with the devkit's detection_cvpr_2019 config, every class range capped at "
+           f"{budget.eval_class_range:g} m"] if budget.eval_class_range > 0 else []),
         f"- run lengths: pre-training {budget.pretrain_steps or 'preset'} steps; fine-tuning "
         + (f"{budget.finetune_steps} steps" if budget.finetune_steps else f"{budget.finetune_epochs or 'preset'} "
            "epochs over the kept keyframes") + f"; batch {budget.batch_size or 'preset'}",
         f"- data: {data}",
         f"- seeds: {seeds} fine-tuning seeds (0..{seeds - 1}, none selected); one pre-training per variant",
-        f"- wall time of this invocation: {wall_s:.0f} s; fine-tuning compute in results.csv: {train_s:.0f} s",
+        f"- wall time of this invocation: {wall_s:.0f} s (runs found complete cost nothing here); fine-tuning "
+        f"compute in results.csv: {train_s:.0f} s",
         "- numbers: percent (mAP, NDS, AP, TP errors, IoU x 100) on the held-out scenes, mean \u00b1 std over seeds; "
         "paper numbers are nuScenes val at the paper's scale, so only the directions compare.", "",
     ]
