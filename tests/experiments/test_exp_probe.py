@@ -71,3 +71,31 @@ def test_probe_learns_a_target_the_features_carry(kind):
     with torch.no_grad():  # held-out keyframes 5..7
         assert iou(probe(feats[5:])[:, 0], targets[5:]) > 0.95
         assert iou(blind(noise[5:])[:, 0], targets[5:]) < 0.4  # noise carries nothing that generalises
+
+
+def test_probe_features_are_standardised_with_the_training_statistics():
+    from unim2ae.experiments.probe import standardise
+
+    g = torch.Generator().manual_seed(1)
+    train = torch.randn(4, 3, 8, 8, generator=g) * torch.tensor([1.0, 50.0, 0.0]).view(1, 3, 1, 1) + 7.0
+    val = train[:2] * 2
+    tr, va = standardise(train, val)
+    torch.testing.assert_close(tr[:, :2].mean(dim=(0, 2, 3)), torch.zeros(2), atol=1e-5, rtol=0)
+    torch.testing.assert_close(tr[:, :2].std(dim=(0, 2, 3)), torch.ones(2), atol=1e-5, rtol=0)
+    assert torch.equal(tr[:, 2], torch.zeros_like(tr[:, 2]))  # a constant channel: centred, not divided by 0
+    mean, std = train[:, 1].mean(), train[:, 1].std()
+    torch.testing.assert_close(va[:, 1], (val[:, 1] - mean) / std)  # held-out maps use the training statistics
+
+
+def test_probe_results_of_another_protocol_are_not_reused(tmp_path):
+    import json
+
+    from unim2ae.experiments.probe import PROTOCOL, ProbeResult, read_results, write_results
+
+    path = tmp_path / "p.json"
+    write_results(path, [ProbeResult("scratch", "linear", 0, 1.0, 2.0)], "random init")
+    assert read_results(path)[0].val_iou == 1.0
+    data = json.loads(path.read_text())
+    data["protocol"] = PROTOCOL - 1
+    path.write_text(json.dumps(data))
+    assert read_results(path) == [] and len(read_results(path, protocol=None)) == 1

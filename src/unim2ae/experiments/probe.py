@@ -4,7 +4,9 @@ The detector's LiDAR encoder (pre-trained export, or randomly initialised for ``
 map ``[C, X, Y]`` (x-major, zeros where no voxel) is computed once per keyframe (test pipeline, no augmentation),
 and a probe is trained on the training keyframes to predict BEV object occupancy (cells whose centre lies inside
 a GT box footprint, class-agnostic) and scored on held-out keyframes by the IoU of the occupied cells at
-probability 0.5, pooled over the keyframes. Two probes: ``linear`` (a 1 x 1 conv) and ``conv`` (two 3 x 3 conv +
+probability 0.5, pooled over the keyframes. The features are standardised per channel with the training
+keyframes' mean and standard deviation first (MAE's linear-probe BatchNorm without affine parameters), so a probe
+sees every encoder at the same scale. Two probes: ``linear`` (a 1 x 1 conv) and ``conv`` (two 3 x 3 conv +
 ReLU layers and a 1 x 1 conv). The loss is the class-balanced BCE (positive weight = negative / positive cells of
 the training set), the same for every encoder; nothing is tuned per variant.
 """
@@ -23,6 +25,9 @@ from unim2ae.geometry.precision import fp32
 from unim2ae.geometry.voxel_grid import VoxelGrid
 
 PROBES = ("linear", "conv")
+# bumped whenever the protocol changes, so that stored results of another protocol are recomputed
+# (1: raw features; 2: features standardised per channel with the training statistics)
+PROTOCOL = 2
 
 
 @dataclass(frozen=True)
@@ -127,10 +132,20 @@ class ProbeResult:
     train_iou: float
 
 
+def standardise(train: torch.Tensor, *others: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Per-channel ``(x - mean) / std`` of ``[N, C, X, Y]`` maps, the statistics from ``train`` (every cell);
+    a constant channel keeps std 1."""
+    mean = train.mean(dim=(0, 2, 3), keepdim=True)
+    std = train.std(dim=(0, 2, 3), keepdim=True)
+    std = torch.where(std > 1e-6, std, torch.ones_like(std))
+    return tuple((x - mean) / std for x in (train, *others))
+
+
 def run_probes(detector, train_set, val_set, variant: str, seeds: int, cfg: ProbeConfig) -> list[ProbeResult]:
     """Every probe kind x seed ``0..seeds-1`` on the frozen encoder of ``detector``."""
     tr_x, tr_y = encoder_features(detector, train_set)
     va_x, va_y = encoder_features(detector, val_set)
+    tr_x, va_x = standardise(tr_x, va_x)
     out = []
     for kind in PROBES:
         for s in range(seeds):
@@ -143,8 +158,13 @@ def run_probes(detector, train_set, val_set, variant: str, seeds: int, cfg: Prob
 
 def write_results(path: Path, results: list[ProbeResult], source: str) -> None:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps({"encoder": source, "results": [asdict(r) for r in results]}, indent=1) + "\n")
+    Path(path).write_text(json.dumps({"encoder": source, "protocol": PROTOCOL,
+                                      "results": [asdict(r) for r in results]}, indent=1) + "\n")
 
 
-def read_results(path: Path) -> list[ProbeResult]:
-    return [ProbeResult(**r) for r in json.loads(Path(path).read_text())["results"]]
+def read_results(path: Path, protocol: int | None = PROTOCOL) -> list[ProbeResult]:
+    """The stored results; ``[]`` when they were made by another protocol (``protocol=None``: any)."""
+    data = json.loads(Path(path).read_text())
+    if protocol is not None and data.get("protocol", 1) != protocol:
+        return []
+    return [ProbeResult(**r) for r in data["results"]]

@@ -123,7 +123,8 @@ def render_probes(probes: Sequence, budget: Budget) -> str:
     names = list(dict.fromkeys(p.variant for p in probes))
     cfg = budget.probe
     lines = ["### Frozen probe: BEV object occupancy from the frozen LiDAR encoder", "",
-             f"The detector's LiDAR encoder, frozen; a probe trained for {cfg.steps} Adam steps (lr {cfg.lr}) on the "
+             f"The detector's LiDAR encoder, frozen; its BEV features standardised per channel (training-set "
+             f"statistics); a probe trained for {cfg.steps} Adam steps (lr {cfg.lr}) on the "
              "training keyframes predicts which BEV cells lie inside a GT box (any class); IoU (%) of the cells with "
              f"probability > {cfg.threshold} on the held-out keyframes (training-set IoU in brackets). Seeds are the "
              "probe's initialisation; the random encoder is the detector's initialisation at seed 0.", "",
