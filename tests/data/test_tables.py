@@ -201,3 +201,14 @@ def test_table_problem_positions_are_stable(tiny_world):
     t["category"][2]["token"] = 17
     report = validate_tables(t, tiny_world / VERSION)
     assert [(p.table, p.token, p.field) for p in report.problems] == [("category", "#2", "token")]
+
+
+def test_a_token_field_holding_a_list_is_its_own_problem(tiny_world, tmp_path):
+    """Found by the fuzz test: a list in ``calibrated_sensor.sensor_token`` broke a cross-row lookup (TypeError)."""
+    t = read_world_tables(tiny_world)
+    row = t["calibrated_sensor"][0]
+    row["sensor_token"] = []
+    t["sample_data"][0]["calibrated_sensor_token"] = ["not", "a", "token"]
+    problems, _ = _validate(world_with_tables(tiny_world, tmp_path / "root", t))
+    fields = {(p.table, p.field) for p in problems}
+    assert ("calibrated_sensor", "sensor_token") in fields and ("sample_data", "calibrated_sensor_token") in fields

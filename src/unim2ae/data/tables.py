@@ -131,6 +131,12 @@ def _tokens_usable(rows: list[dict]) -> bool:
     return all(isinstance(r.get("token"), str) and r["token"] for r in rows)
 
 
+def _key(value):
+    """``value`` when it can be a token (a string), else ``None``: a list or object in a token field is that
+    field's own problem, and must not break the cross-row lookups (sets and dicts need hashable keys)."""
+    return value if isinstance(value, str) else None
+
+
 def _ok(row: dict, key: str, name: str) -> bool:
     """The field is present and of its schema type (so cross-row checks do not repeat field problems)."""
     return key in row and SCHEMA[name][key](row[key]) is None
@@ -237,7 +243,7 @@ def _sensor_problems(tables: Tables, index: dict, where, required: tuple[str, ..
     sensors, calibs = tables["sensor"], tables["calibrated_sensor"]
 
     def channel_of_calib(cs_token) -> str | None:
-        j = index["calibrated_sensor"].get(cs_token)
+        j = index["calibrated_sensor"].get(_key(cs_token))
         if j is None or not _ok(calibs[j], "sensor_token", "calibrated_sensor"):
             return None
         k = index["sensor"].get(calibs[j]["sensor_token"])
@@ -253,7 +259,7 @@ def _sensor_problems(tables: Tables, index: dict, where, required: tuple[str, ..
         s["token"] for s in sensors if _ok(s, "token", "sensor") and s.get("modality") == "camera"
     }
     for i, cs in enumerate(calibs):
-        if cs.get("sensor_token") in camera_sensors and _ok(cs, "camera_intrinsic", "calibrated_sensor"):
+        if _key(cs.get("sensor_token")) in camera_sensors and _ok(cs, "camera_intrinsic", "calibrated_sensor"):
             k = cs["camera_intrinsic"]
             if k == [] or not (k[0][0] > 0 and k[1][1] > 0):
                 out.append(TableProblem(where("calibrated_sensor"), "calibrated_sensor", _row_id(cs, i),
@@ -266,15 +272,15 @@ def _sensor_problems(tables: Tables, index: dict, where, required: tuple[str, ..
     unknown = set()  # samples with a row of unknown key-frame status or channel: already a problem of that row
     for i, sd in enumerate(tables["sample_data"]):
         if not _ok(sd, "is_key_frame", "sample_data"):
-            unknown.add(sd.get("sample_token"))
+            unknown.add(_key(sd.get("sample_token")))
             continue
         if not sd["is_key_frame"]:
             continue
         channel = channel_of_calib(sd.get("calibrated_sensor_token"))
         if channel is None:
-            unknown.add(sd.get("sample_token"))
+            unknown.add(_key(sd.get("sample_token")))
             continue
-        if index["sample_data"].get(sd.get("token"), i) != i:
+        if index["sample_data"].get(_key(sd.get("token")), i) != i:
             continue  # a duplicated row: its own problem, not a second key frame
         if channel in cameras:
             for key in ("width", "height"):
