@@ -1,6 +1,8 @@
-"""The tiny camera-only and fusion (ConvFuser) segmenters overfit one synthetic scene: AdamW on its two keyframes
-(test pipeline, no augmentation) lifts the pooled map mIoU on that scene clearly above its value at initialisation
-(measured on one core: camera 0.13 -> 0.48 after 50 steps, fusion 0.13 -> 0.64 after 40 steps; 30-75 s each)."""
+"""The tiny fusion (ConvFuser) segmenter overfits one synthetic scene: AdamW on its two keyframes (test pipeline,
+no augmentation) lifts the pooled map mIoU on that scene clearly above its value at initialisation (measured on one
+core: 0.13 -> 0.64 after 40 steps; ~30 s). The camera-only model's overfit test is
+tests/downstream/segmentation/test_seg_model.py (0.13 -> 0.53 after 60 steps); this file ran it too (0.13 -> 0.48
+after 50 steps) until the suite's time budget asked for one camera case."""
 
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ def _miou(model: Segmenter, batch, classes) -> float:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("modalities", "steps"), [("camera", 50), ("both", 40)])
+@pytest.mark.parametrize(("modalities", "steps"), [("both", 40)])
 def test_tiny_segmenter_overfits_one_synthetic_scene(ft_synth_root, modalities, steps):
     cfg = frc.resolve_segmentation("tiny", DataSource(root=str(ft_synth_root)), modalities=modalities,
                                    source_width=320)
