@@ -96,3 +96,14 @@ def test_a_damaged_checkpoint_is_refused_by_export_and_evaluate(tiny_run, tmp_pa
     assert f"{weights}: damaged" in capsys.readouterr().err
     assert main(["visualize", "--checkpoint", str(run), "--out", str(tmp_path / "viz")]) == EXIT_CHECKPOINT
     assert f"{weights}: damaged" in capsys.readouterr().err
+
+
+def test_visualize_reports_a_bad_dataroot_through_the_error_boundary(tiny_run, tmp_path, capsys):
+    """A data problem is the data family (exit 3) on stderr naming the dataroot, not a local exit 2 on stdout."""
+    from unim2ae.errors import EXIT_DATA
+
+    missing = tmp_path / "no_such_dataroot"
+    assert main(["visualize", "--checkpoint", str(tiny_run), "--data", str(missing),
+                 "--out", str(tmp_path / "viz")]) == EXIT_DATA
+    captured = capsys.readouterr()
+    assert "error (data)" in captured.err and str(missing) in captured.err and "error" not in captured.out

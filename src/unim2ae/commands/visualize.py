@@ -160,22 +160,17 @@ def draw_detections(model, cfg, sample, out_dir, name: str, score_threshold: flo
 def run_detection(args, ck) -> int:
     import dataclasses
 
-    from unim2ae.config import ConfigError
-    from unim2ae.data.errors import DataError
     from unim2ae.downstream import run_config as frc
     from unim2ae.train.checkpoint import load_weights
 
-    try:
-        cfg = frc.loads(ck.config_yaml, f"{ck.path}/config.yaml")
-        src = source_of(args, cfg.source)
-        # the camera pictures need the images even when the detector reads none
-        cfg = dataclasses.replace(cfg, source=src, data=dataclasses.replace(cfg.data, load_images=True))
-        dataset = frc.build_dataset(cfg, train=False)
-        model = frc.build_model(cfg)
-        load_weights(model, ck.weights, ck.path)
-    except (ConfigError, DataError, KeyError, ValueError) as e:
-        print(f"visualize: {e}")
-        return 2
+    # bad configs and data raise the project's errors: the CLI's error boundary names them (exit 2 / 3)
+    cfg = frc.loads(ck.config_yaml, f"{ck.path}/config.yaml")
+    src = source_of(args, cfg.source)
+    # the camera pictures need the images even when the detector reads none
+    cfg = dataclasses.replace(cfg, source=src, data=dataclasses.replace(cfg.data, load_images=True))
+    dataset = frc.build_dataset(cfg, train=False)
+    model = frc.build_model(cfg)
+    load_weights(model, ck.weights, ck.path)
     model.eval()
     written = []
     for i in range(args.first, min(len(dataset), args.first + args.samples)):
@@ -189,21 +184,14 @@ def run_segmentation(args, ck) -> int:
     import dataclasses
 
     from unim2ae import viz_segmentation
-    from unim2ae.config import ConfigError
-    from unim2ae.data.errors import DataError
     from unim2ae.downstream import run_config as frc
     from unim2ae.train.checkpoint import load_weights
 
-    try:
-        cfg = frc.loads_any(ck.config_yaml, f"{ck.path}/config.yaml")
-        src = source_of(args, cfg.source)
-        cfg = dataclasses.replace(cfg, source=src)
-        dataset = frc.build_segmentation_dataset(cfg, train=False)
-        model = frc.build_segmenter(cfg)
-        load_weights(model, ck.weights, ck.path)
-    except (ConfigError, DataError, KeyError, ValueError) as e:
-        print(f"visualize: {e}")
-        return 2
+    cfg = frc.loads_any(ck.config_yaml, f"{ck.path}/config.yaml")
+    cfg = dataclasses.replace(cfg, source=source_of(args, cfg.source))
+    dataset = frc.build_segmentation_dataset(cfg, train=False)
+    model = frc.build_segmenter(cfg)
+    load_weights(model, ck.weights, ck.path)
     model.eval()
     written = []
     for i in range(args.first, min(len(dataset), args.first + args.samples)):
@@ -237,26 +225,24 @@ def run(args) -> int:
     import yaml
 
     from unim2ae.config import ConfigError
-    from unim2ae.data.errors import DataError
     from unim2ae.train import run_config as rc
     from unim2ae.train.checkpoint import load_checkpoint, load_weights
 
+    ck = load_checkpoint(args.checkpoint, with_state=False)
     try:
-        ck = load_checkpoint(args.checkpoint, with_state=False)
         meta = yaml.safe_load(ck.config_yaml)
-        if isinstance(meta, dict) and meta.get("task") == "detection":
-            return run_detection(args, ck)
-        if isinstance(meta, dict) and meta.get("task") == "segmentation":
-            return run_segmentation(args, ck)
-        cfg = rc.loads(ck.config_yaml, f"{ck.path}/config.yaml")
-        src = source_of(args, cfg.source)
-        cfg = dataclasses.replace(cfg, source=src)
-        dataset = rc.build_dataset(cfg, train=False)
-        model = rc.build_model(cfg)
-        load_weights(model, ck.weights, ck.path)
-    except (ConfigError, DataError, KeyError, ValueError, yaml.YAMLError) as e:
-        print(f"visualize: {e}")
-        return 2
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{ck.path}/config.yaml: {e}") from e
+    if isinstance(meta, dict) and meta.get("task") == "detection":
+        return run_detection(args, ck)
+    if isinstance(meta, dict) and meta.get("task") == "segmentation":
+        return run_segmentation(args, ck)
+    # bad configs and data raise the project's errors: the CLI's error boundary names them (exit 2 / 3)
+    cfg = rc.loads(ck.config_yaml, f"{ck.path}/config.yaml")
+    cfg = dataclasses.replace(cfg, source=source_of(args, cfg.source))
+    dataset = rc.build_dataset(cfg, train=False)
+    model = rc.build_model(cfg)
+    load_weights(model, ck.weights, ck.path)
     model.eval()
     out = Path(args.out)
     written = []
