@@ -18,10 +18,10 @@ import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
-from unim2ae.geometry.precision import fp32
 from unim2ae.geometry.voxel_grid import VoxelGrid
 
 PROBES = ("linear", "conv")
@@ -41,25 +41,28 @@ class ProbeConfig:
     threshold: float = 0.5
 
 
-@fp32
 def box_occupancy(boxes: torch.Tensor, grid: VoxelGrid) -> torch.Tensor:
     """``[X, Y]`` bool: the BEV cells of ``grid`` whose centre lies inside the footprint of one of ``boxes``.
+
+    The footprint test is :func:`unim2ae.data.detection.box_ops.points_in_boxes` (float64) on the cell centres,
+    every box made infinitely tall (a BEV cell has no height).
 
     Args:
         boxes: ``(M, 9)`` ``(x, y, z, l, w, h, yaw, vx, vy)`` in the grid's frame (l along the heading, yaw
             counter-clockwise from +x).
     """
-    centres = grid.dense_centers(boxes.device)[:, :, 0, :2]  # [X, Y, 2]
+    from unim2ae.data.detection.box_ops import points_in_boxes
+
+    centres = grid.dense_centers()[:, :, 0, :2]  # [X, Y, 2]
     X, Y = centres.shape[:2]
     if boxes.shape[0] == 0:
         return torch.zeros(X, Y, dtype=torch.bool, device=boxes.device)
-    b = boxes.float()
-    d = centres.reshape(1, -1, 2) - b[:, None, :2]  # [M, XY, 2]
-    c, s = torch.cos(b[:, 6])[:, None], torch.sin(b[:, 6])[:, None]
-    along = d[..., 0] * c + d[..., 1] * s  # the box frame: rotate by -yaw
-    across = -d[..., 0] * s + d[..., 1] * c
-    inside = (along.abs() <= b[:, 3:4] / 2) & (across.abs() <= b[:, 4:5] / 2)
-    return inside.any(0).view(X, Y)
+    cells = np.zeros((X * Y, 3))
+    cells[:, :2] = centres.reshape(-1, 2).numpy()
+    footprints = boxes.detach().cpu().double().numpy()[:, :7].copy()
+    footprints[:, 2], footprints[:, 5] = 0.0, np.inf
+    inside = points_in_boxes(cells, footprints).any(axis=1)
+    return torch.from_numpy(inside).view(X, Y).to(boxes.device)
 
 
 def make_probe(kind: str, channels: int, hidden: int) -> nn.Module:
