@@ -149,7 +149,7 @@ def main() -> int:
     p.add_argument("--full", action="store_true", help="every token is a query (the real layer)")
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--threads", type=int, default=torch.get_num_threads())
-    p.add_argument("--impl", choices=["gather", "compiled"], default="gather", help="our sampling core")
+    p.add_argument("--impl", choices=["gather", "compiled", "fused"], default="gather", help="our sampling core")
     add_device_args(p)
     p.add_argument("--worker", choices=["official", "ours"], help=argparse.SUPPRESS)
     args = p.parse_args()

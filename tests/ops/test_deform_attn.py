@@ -1,4 +1,4 @@
-"""Deformable attention: reference vs gather fast path vs a hand-written brute force."""
+"""Deformable attention: reference vs the gather and fused fast paths vs a hand-written brute force."""
 
 from __future__ import annotations
 
@@ -8,12 +8,24 @@ import math
 import pytest
 import torch
 
+from unim2ae.ops import deform_attn_fused
 from unim2ae.ops.deform_attn import (
     deform_attn,
     deform_attn_gather,
     deform_attn_reference,
     level_starts,
 )
+
+
+def deform_attn_fused_impl(value, shapes, starts, loc, attn):
+    return deform_attn(value, shapes, starts, loc, attn, impl="fused")
+
+
+# the fused kernel is compiled on first use (~15 s once per machine); where no C++ toolchain builds it the op
+# falls back to the gather path, which these tests would then only re-test, so they say why they skip
+needs_fused = pytest.mark.skipif(not deform_attn_fused.available(),
+                                 reason=f"fused kernel unavailable: {deform_attn_fused.unavailable_reason()}")
+FAST_PATHS = [deform_attn_gather, pytest.param(deform_attn_fused_impl, marks=needs_fused)]
 
 # "3z1": every level one cell deep (a Z = 1 volume), which the gather path handles with 4 corners
 SHAPES = {2: [(3, 5), (2, 3)], 3: [(2, 3, 4), (1, 2, 3)], "3z1": [(1, 3, 4), (1, 2, 2)]}
@@ -60,17 +72,18 @@ def _brute_force(value, shapes, starts, loc, attn):
 
 
 @pytest.mark.parametrize("d", [2, 3, "3z1"])
-@pytest.mark.parametrize("fn", [deform_attn_reference, deform_attn_gather])
+@pytest.mark.parametrize("fn", [deform_attn_reference, *FAST_PATHS])
 def test_matches_brute_force(d, fn):
     value, shapes, starts, loc, attn = _inputs(d, dtype=torch.float64)
     torch.testing.assert_close(fn(value, shapes, starts, loc, attn), _brute_force(value, shapes, starts, loc, attn))
 
 
 @pytest.mark.parametrize("d", [2, 3, "3z1"])
-def test_gather_matches_reference_outputs_and_grads(d):
+@pytest.mark.parametrize("fast", FAST_PATHS)
+def test_fast_path_matches_reference_outputs_and_grads(d, fast):
     value, shapes, starts, loc, attn = _inputs(d, B=2, Q=7, H=3, Dh=4, K=3)
     grads = []
-    for fn in (deform_attn_reference, deform_attn_gather):
+    for fn in (deform_attn_reference, fast):
         v, lc, a = (t.clone().requires_grad_(True) for t in (value, loc, attn))
         out = fn(v, shapes, starts, lc, a)
         w = torch.randn(out.shape, generator=torch.Generator().manual_seed(1))
@@ -95,7 +108,7 @@ def test_gather_chunking_does_not_change_result():
 
 
 @pytest.mark.parametrize("d", [2, 3, "3z1"])
-@pytest.mark.parametrize("fn", [deform_attn_reference, deform_attn_gather])
+@pytest.mark.parametrize("fn", [deform_attn_reference, *FAST_PATHS])
 def test_gradcheck_float64(d, fn):
     value, shapes, starts, loc, attn = _inputs(d, B=1, Q=2, H=2, Dh=2, K=2, dtype=torch.float64, spread=0.2)
     # keep samples away from integer pixel positions, where bilinear weights have kinks
@@ -175,11 +188,61 @@ def test_compiled_path_code_matches_reference_and_falls_back_without_a_compiler(
         torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-5)
 
 
-def test_auto_impl_takes_gather_only_for_large_cpu_calls():
+def test_auto_impl_takes_fused_on_the_cpu_else_gather_only_for_large_calls(monkeypatch):
     from unim2ae.ops.deform_attn import AUTO_GATHER_BYTES, auto_impl
 
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
     full_mmim = 1 * 160_000 * 8 * 2 * 4 * 24 * 4  # B Q H Lv K Dh fp32: the paper MMIM layer's sampled values
-    assert full_mmim >= AUTO_GATHER_BYTES and auto_impl(cpu, full_mmim) == "gather"
-    assert auto_impl(cpu, 2 * 2048 * 4 * 2 * 4 * 8 * 4) == "reference"  # a tiny-preset layer: grid_sample
+    tiny = 2 * 2048 * 4 * 2 * 4 * 8 * 4  # a tiny-preset layer
     assert auto_impl(cuda, full_mmim) == "reference"
+    monkeypatch.setattr(deform_attn_fused, "available", lambda: True)
+    assert auto_impl(cpu, full_mmim) == "fused" and auto_impl(cpu, tiny) == "fused"
+    monkeypatch.setattr(deform_attn_fused, "available", lambda: False)  # no toolchain: size decides
+    assert full_mmim >= AUTO_GATHER_BYTES and auto_impl(cpu, full_mmim) == "gather"
+    assert auto_impl(cpu, tiny) == "reference"
+
+
+@needs_fused
+def test_fused_under_bf16_autocast_and_bf16_inputs_runs_in_fp32():
+    value, shapes, starts, loc, attn = _inputs(3, Q=6)
+    want = deform_attn_reference(value, shapes, starts, loc, attn)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = deform_attn(value, shapes, starts, loc, attn, impl="fused")
+    assert got.dtype == torch.float32
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    half = deform_attn(value.bfloat16(), shapes, starts, loc.bfloat16(), attn.bfloat16(), impl="fused")
+    assert half.dtype == torch.bfloat16  # computed in fp32 from the bf16 inputs, returned in their dtype
+    rounded = [t.bfloat16().float() for t in (value, loc, attn)]
+    ref = deform_attn_reference(rounded[0], shapes, starts, rounded[1], rounded[2])
+    torch.testing.assert_close(half.float(), ref, rtol=1e-2, atol=1e-2)
+
+
+@needs_fused
+def test_fused_does_not_touch_its_inputs_and_only_computes_the_gradients_asked_for():
+    value, shapes, starts, loc, attn = _inputs(2, Q=6)
+    copies = [t.clone() for t in (value, loc, attn)]
+    v = value.clone().requires_grad_(True)
+    out = deform_attn(v, shapes, starts, loc, attn, impl="fused")  # only the value needs a gradient
+    out.square().sum().backward()
+    ref_v = value.clone().requires_grad_(True)
+    deform_attn_reference(ref_v, shapes, starts, loc, attn).square().sum().backward()
+    torch.testing.assert_close(v.grad, ref_v.grad, rtol=1e-4, atol=1e-5)
+    for t, c in zip((value, loc, attn), copies):
+        assert torch.equal(t, c)
+
+
+def test_fused_falls_back_to_gather_with_a_warning_when_it_cannot_build(monkeypatch):
+    monkeypatch.setenv(deform_attn_fused.DISABLE_ENV, "1")
+    deform_attn_fused._load.cache_clear()
+    deform_attn_fused._warn_fallback.cache_clear()
+    try:
+        assert not deform_attn_fused.available()
+        assert deform_attn_fused.DISABLE_ENV in deform_attn_fused.unavailable_reason()
+        value, shapes, starts, loc, attn = _inputs(3)
+        with pytest.warns(RuntimeWarning, match="gather path"):
+            got = deform_attn(value, shapes, starts, loc, attn, impl="fused")
+        torch.testing.assert_close(got, deform_attn_gather(value, shapes, starts, loc, attn))
+    finally:
+        monkeypatch.delenv(deform_attn_fused.DISABLE_ENV)
+        deform_attn_fused._load.cache_clear()
+        deform_attn_fused._warn_fallback.cache_clear()

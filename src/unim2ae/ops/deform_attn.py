@@ -27,10 +27,15 @@ Two implementations, same signature, selected by ``impl`` in :func:`deform_attn`
   Nothing ``[B*H, Dh, Q, K]``-sized is kept, so memory stays flat in ``Q`` (about 1/3 of the official
   layer at the MMIM size).
 
-``impl="auto"`` (:func:`auto_impl`): ``"gather"`` on the CPU for large calls (the paper MMIM layer: the memory
-win, at about the speed of ``grid_sample``), ``"reference"`` for small ones (``grid_sample`` is about 3x faster at
-the tiny sizes; measured, docs/performance.md) and on any other device (``grid_sample`` is a native CUDA kernel)
-until ``benchmarks/gpu_check.py`` measures the gather path there.
+A third, ``"fused"`` (:mod:`.deform_attn_fused`), is a C++ CPU kernel of the same computation (corners, gather,
+weighting and the backward's scatter in one loop per head), compiled on first use; where it cannot build it
+falls back to ``"gather"``.
+
+``impl="auto"`` (:func:`auto_impl`): on the CPU ``"fused"`` when it builds; else ``"gather"`` for large calls
+(the paper MMIM layer: the memory win, at about the speed of ``grid_sample``) and ``"reference"`` for small ones
+(``grid_sample`` is about 3x faster than the gather path at the tiny sizes; docs/performance.md); on any other
+device ``"reference"`` (``grid_sample`` is a native CUDA kernel) until ``benchmarks/gpu_check.py`` measures the
+other paths there.
 """
 
 from __future__ import annotations
@@ -47,7 +52,7 @@ import torch.nn.functional as F
 from unim2ae import debug
 from unim2ae.geometry.precision import full_precision
 
-Impl = Literal["auto", "reference", "gather", "compiled"]
+Impl = Literal["auto", "reference", "gather", "compiled", "fused"]
 # Working-set budget of one query chunk, per device type. CPU: 32 MiB, tuned on this 2-core machine (the
 # forward needs only corner indices and weights per query, no Dh factor, so its chunks are ~Dh times
 # larger; few large ops also suffer least from the thread wake-up stalls of a loaded CPU; the backward's
@@ -371,6 +376,16 @@ def _compiled(value, spatial_shapes, level_start, sampling_locations, attention_
     return deform_attn_compiled(value.to(dtype), shapes, sampling_locations.to(dtype), attention_weights.to(dtype))
 
 
+def _fused(value, spatial_shapes, level_start, sampling_locations, attention_weights) -> torch.Tensor:
+    """``impl="fused"``: the C++ CPU kernel (:mod:`.deform_attn_fused`; the gather path where it cannot build)."""
+    from unim2ae.ops.deform_attn_fused import deform_attn_fused
+
+    shapes = static_shapes(spatial_shapes)
+    _check(value, shapes, level_start, sampling_locations, attention_weights)
+    dtype = torch.promote_types(value.dtype, sampling_locations.dtype)
+    return deform_attn_fused(value.to(dtype), shapes, sampling_locations.to(dtype), attention_weights.to(dtype))
+
+
 def deform_attn(
     value: torch.Tensor,
     spatial_shapes: torch.Tensor,
@@ -381,10 +396,10 @@ def deform_attn(
 ) -> torch.Tensor:
     """Multi-level deformable attention sampling; ``impl`` picks the implementation (the one place).
 
-    ``"auto"`` decides by device and size (:func:`auto_impl`): on the CPU ``"gather"`` when the reference would
-    materialise at least :data:`AUTO_GATHER_BYTES` of sampled values (it is then about as fast as ``grid_sample``
-    with a third of its memory, docs/performance.md), else the ``grid_sample`` reference (about 3x faster at
-    the tiny preset's sizes); the reference on any other device until a GPU benchmark shows otherwise.
+    ``"auto"`` decides by device and size (:func:`auto_impl`): on the CPU the fused kernel when it builds, else
+    ``"gather"`` when the reference would materialise at least :data:`AUTO_GATHER_BYTES` of sampled values and
+    the ``grid_sample`` reference below that; the reference on any other device until a GPU benchmark shows
+    otherwise.
     The sampling runs in fp32 whatever autocast says (locations and interpolation weights: in bf16 a
     200-cell axis steps a whole cell); the result has the promoted dtype of ``value`` and the locations.
     Shapes as in :func:`deform_attn_reference` (``spatial_shapes`` a tuple or a CPU tensor); returns
@@ -393,9 +408,10 @@ def deform_attn(
     if impl == "auto":
         B, Q, H, Lv, K = sampling_locations.shape[:5]
         impl = auto_impl(value.device, B * Q * H * Lv * K * value.shape[-1] * value.element_size())
-    if impl not in ("reference", "gather", "compiled"):
-        raise ValueError(f"deform_attn: unknown impl {impl!r}; use 'auto', 'reference', 'gather' or 'compiled'")
-    fn = {"reference": deform_attn_reference, "gather": deform_attn_gather, "compiled": _compiled}[impl]
+    fn = {"reference": deform_attn_reference, "gather": deform_attn_gather, "compiled": _compiled,
+          "fused": _fused}.get(impl)
+    if fn is None:
+        raise ValueError(f"deform_attn: unknown impl {impl!r}; use one of auto, reference, gather, compiled, fused")
     with full_precision():
         return fn(value, spatial_shapes, level_start, sampling_locations, attention_weights)
 
@@ -407,9 +423,17 @@ AUTO_GATHER_BYTES = 256 * 2**20
 
 def auto_impl(device: torch.device, sampled_bytes: int = AUTO_GATHER_BYTES) -> str:
     """The implementation ``impl="auto"`` picks on ``device`` for a call whose reference would materialise
-    ``sampled_bytes`` of sampled values: ``"gather"`` on the CPU from :data:`AUTO_GATHER_BYTES` up (memory),
-    else ``"reference"`` (``grid_sample`` is faster on small problems, and native on accelerators)."""
-    return "gather" if device.type == "cpu" and sampled_bytes >= AUTO_GATHER_BYTES else "reference"
+    ``sampled_bytes`` of sampled values: on the CPU the fused C++ kernel (:mod:`.deform_attn_fused`) whenever it
+    builds (the fastest at every size measured: 3.7x ``grid_sample`` at the tiny preset's size, 3.6x the official
+    layer at the MMIM size); without it ``"gather"`` from :data:`AUTO_GATHER_BYTES` up (memory) and the
+    ``grid_sample`` reference below; on any other device the reference (native there)."""
+    if device.type != "cpu":
+        return "reference"
+    from unim2ae.ops import deform_attn_fused
+
+    if deform_attn_fused.available():
+        return "fused"
+    return "gather" if sampled_bytes >= AUTO_GATHER_BYTES else "reference"
 
 
 @functools.lru_cache(maxsize=256)

@@ -55,7 +55,7 @@ class FusionConfig:
     mmim_ffn_dim: int = 768
     mmim_dropout: float = 0.0
     pos_temperature: float = 10000.0
-    deform_impl: Literal["auto", "reference", "gather", "compiled"] = "auto"
+    deform_impl: Literal["auto", "reference", "gather", "compiled", "fused"] = "auto"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "camera_grid_scale", tuple(int(s) for s in self.camera_grid_scale))
