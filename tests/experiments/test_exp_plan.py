@@ -97,3 +97,19 @@ def test_eval_config_caps_every_class_range(tmp_path):
     args = task.evaluate_args(tmp_path, Source("D", "v1.0-mini", split="val"), tmp_path / "e", path)
     assert args[args.index("--config") + 1] == path
     assert "--config" not in task.evaluate_args(tmp_path, Source("D", "v1.0-mini", split="val"), tmp_path / "e")
+
+
+def test_reproduce_errors_reach_the_cli_error_boundary(tmp_path, capsys):
+    from unim2ae.cli import main
+
+    out = tmp_path / "out"
+    check_budget_folder(out, BUDGETS["smoke"])
+    assert main(["reproduce", "--budget", "cpu", "--out", str(out)]) == 1  # a folder of another budget
+    err = capsys.readouterr().err
+    assert "budget.json" in err or "another --out" in err
+    assert main(["reproduce", "--budget", "smoke", "--out", str(tmp_path / "o2"), "--seeds", "0"]) == 2
+    assert "--seeds" in capsys.readouterr().err
+    bad = tmp_path / "notaworld"
+    bad.mkdir()
+    assert main(["reproduce", "--budget", "smoke", "--out", str(tmp_path / "o3"), "--data", str(bad)]) == 2
+    assert "train/v1.0-mini" in capsys.readouterr().err

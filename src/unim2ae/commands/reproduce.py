@@ -28,12 +28,17 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from unim2ae.experiments.pipeline import ReproduceError, reproduce
+    """Errors reach the CLI's error boundary (stderr, the family's exit code): a run that fails or a folder of
+    another budget is a ReproduceError (1); a bad value or a --data folder that is not a synthetic world is a
+    usage error (2)."""
+    from unim2ae.config import ConfigError
+    from unim2ae.experiments.pipeline import reproduce
 
     try:
         outcome = reproduce(args.budget, args.out, data=args.data, only=args.only or (), seeds=args.seeds)
-    except (ReproduceError, ValueError, FileNotFoundError) as e:
-        print(f"reproduce: {e}")
-        return 2
+    except (ValueError, FileNotFoundError) as e:
+        if isinstance(e, ConfigError):
+            raise
+        raise ConfigError(f"reproduce: {e}") from e
     print(f"reproduce: {len(outcome.rows)} fine-tuning runs reported in {outcome.report}")
     return 0
