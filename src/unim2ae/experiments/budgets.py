@@ -3,8 +3,9 @@
 - ``smoke``: every table's machinery in minutes on two CPU cores: the ``tiny`` preset, one pre-training and
   one fine-tuning step per run, one seed, 20 % and 100 % labels only, a synthetic world of 3 + 1 keyframes.
 - ``cpu``: the miniature: the ``small`` preset, a synthetic world of separate train and held-out val scenes
-  (world seeds :data:`CPU_WORLD` used nowhere else), 3 seeds; the default tables sized for about an hour on
-  two cores (docs/reproduce.md: the measured step times behind the lengths).
+  (world seeds :data:`CPU_WORLD` used nowhere else), 3 seeds, the same 480 fine-tuning steps at every label
+  fraction (20 epochs at 100 %: with 20 epochs at 20 %, 96 steps, nothing learned); the default tables sized for
+  about an hour on two cores (docs/reproduce.md: the measured step times behind the lengths).
 - ``full``: the paper protocol on nuScenes (``paper`` presets, official splits, torchrun on 8 GPUs); the runner
   writes the commands (``OUT/commands.sh``) and reports the runs that are complete.
 
@@ -89,7 +90,9 @@ ALL_TABLES = ("detection", "data_efficiency", "module_ablation", "masking_ratio"
               "segmentation")
 
 SMOKE_WORLD = World(train_scenes=1, val_scenes=1, samples_per_scene=3, train_seed=14_001, val_seed=14_002)
-CPU_WORLD = World(train_scenes=6, val_scenes=2, samples_per_scene=8, train_seed=14_101, val_seed=14_102)
+# 8 held-out scenes (64 keyframes): on 2 scenes the evaluation alone added noise (the seed spread of the scratch
+# detector's mAP fell from 4.1 to 2.5 points when the same checkpoints were scored on 8; docs/reproduce.md)
+CPU_WORLD = World(train_scenes=6, val_scenes=8, samples_per_scene=8, train_seed=14_101, val_seed=14_102)
 
 BUDGETS: dict[str, Budget] = {
     "smoke": Budget(
@@ -100,7 +103,7 @@ BUDGETS: dict[str, Budget] = {
     ),
     "cpu": Budget(
         name="cpu", preset="small", base_preset="tiny", pretrain_overrides=SMALL_PRETRAIN_OVERRIDES,
-        finetune_overrides=SMALL_FINETUNE_OVERRIDES, pretrain_steps=300, finetune_epochs=20, batch_size=2, seeds=3,
+        finetune_overrides=SMALL_FINETUNE_OVERRIDES, pretrain_steps=300, finetune_steps=480, batch_size=2, seeds=3,
         fractions=(0.2, 1.0), world=CPU_WORLD, default_tables=("detection", "data_efficiency"),
         eval_class_range=25.0, probe=ProbeConfig(),
         notes=("the miniature: small models and a small synthetic world; directions, not magnitudes",),
