@@ -59,3 +59,15 @@ def _index_cache_in_tmp(tmp_path_factory):
         os.environ.pop("UNIM2AE_CACHE_DIR", None)
     else:
         os.environ["UNIM2AE_CACHE_DIR"] = old
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _fused_kernel_built_once():
+    """Build (or load from PyTorch's extension cache) the fused deformable-attention kernel before any test, so
+    that a subprocess test (torchrun ranks with short timeouts) loads it in milliseconds instead of compiling it
+    in the middle of a collective. Where it cannot build, the op's gather fallback runs (and the fused tests
+    say why they skip)."""
+    from unim2ae.ops import deform_attn_fused
+
+    deform_attn_fused.available()
+    yield
