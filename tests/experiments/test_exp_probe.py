@@ -99,3 +99,22 @@ def test_probe_results_of_another_protocol_are_not_reused(tmp_path):
     data["protocol"] = PROTOCOL - 1
     path.write_text(json.dumps(data))
     assert read_results(path) == [] and len(read_results(path, protocol=None)) == 1
+
+
+def test_effective_rank_counts_the_directions_the_features_use():
+    from unim2ae.experiments.probe import effective_rank
+
+    gen = torch.Generator().manual_seed(0)
+    basis = torch.linalg.qr(torch.randn(8, 8, generator=gen, dtype=torch.float64))[0]
+    for k in (1, 3, 8):
+        # cells spread equally along k orthogonal directions (+-1 each, zero mean): effective rank k
+        coeff = torch.zeros(4 * k, 8, dtype=torch.float64)
+        for j in range(k):
+            coeff[4 * j: 4 * j + 2, j], coeff[4 * j + 2: 4 * j + 4, j] = 1.0, -1.0
+        cells = coeff @ basis.T + 5.0  # an offset (the mean) is not a direction
+        feats = cells.T.reshape(1, 8, 4 * k, 1)
+        assert abs(effective_rank(feats) - k) < 1e-6
+    # empty cells (no voxel, all channels zero) are left out, not counted as a point at the origin
+    feats = torch.zeros(1, 8, 6, 6)
+    feats[0, :, :2, 0] = torch.tensor([[1.0, -1.0]] * 8) * torch.arange(1, 9).view(8, 1)
+    assert abs(effective_rank(feats) - 1.0) < 1e-6

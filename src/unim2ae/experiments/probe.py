@@ -9,6 +9,9 @@ keyframes' mean and standard deviation first (MAE's linear-probe BatchNorm witho
 sees every encoder at the same scale. Two probes: ``linear`` (a 1 x 1 conv) and ``conv`` (two 3 x 3 conv +
 ReLU layers and a 1 x 1 conv). The loss is the class-balanced BCE (positive weight = negative / positive cells of
 the training set), the same for every encoder; nothing is tuned per variant.
+
+Beside the IoU, :func:`effective_rank` of the raw held-out features says how many directions the encoder's BEV
+features really use (a pre-training that collapses them to a few directions shows here before any probe).
 """
 
 from __future__ import annotations
@@ -26,8 +29,9 @@ from unim2ae.geometry.voxel_grid import VoxelGrid
 
 PROBES = ("linear", "conv")
 # bumped whenever the protocol changes, so that stored results of another protocol are recomputed
-# (1: raw features; 2: features standardised per channel with the training statistics)
-PROTOCOL = 2
+# (1: raw features; 2: features standardised per channel with the training statistics; 3: 2 + the features'
+# effective rank)
+PROTOCOL = 3
 
 
 @dataclass(frozen=True)
@@ -91,6 +95,23 @@ def encoder_features(detector, dataset) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.stack(feats), torch.stack(targets)
 
 
+def effective_rank(feats: torch.Tensor) -> float:
+    """The effective rank (Roy & Vetterli 2007) of BEV features ``[N, C, X, Y]``: ``exp`` of the entropy of the
+    normalised squared singular values of the centred ``(cells, C)`` matrix, over the cells where some channel is
+    non-zero (cells with no voxel are zeros and carry nothing). ``k`` equal directions give ``k``; one gives 1.
+    In float64, whatever the input dtype."""
+    x = feats.permute(0, 2, 3, 1).reshape(-1, feats.shape[1]).double()
+    x = x[x.abs().sum(1) > 0]
+    if x.shape[0] < 2:
+        return math.nan
+    energy = torch.linalg.svdvals(x - x.mean(0)).square()
+    if energy.sum() <= 0:
+        return math.nan
+    p = energy / energy.sum()
+    p = p[p > 0]
+    return float(torch.exp(-(p * p.log()).sum()))
+
+
 def iou(logits: torch.Tensor, targets: torch.Tensor, threshold: float = 0.5) -> float:
     """Pooled IoU of ``sigmoid(logits) > threshold`` against ``targets`` (same shape); NaN when both are empty."""
     pred = torch.sigmoid(logits) > threshold
@@ -126,13 +147,16 @@ def _fit(probe, opt, loss_fn, feats, y, cfg: ProbeConfig, gen) -> None:
 
 @dataclass(frozen=True)
 class ProbeResult:
-    """One probe of one encoder: the held-out IoU (percent) and the training IoU (percent) for reference."""
+    """One probe of one encoder: the held-out IoU (percent) and the training IoU (percent) for reference;
+    ``feature_rank`` the :func:`effective_rank` of the encoder's raw held-out features (the same for each probe
+    of an encoder)."""
 
     variant: str
     probe: str
     seed: int
     val_iou: float
     train_iou: float
+    feature_rank: float = math.nan
 
 
 def standardise(train: torch.Tensor, *others: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -148,6 +172,7 @@ def run_probes(detector, train_set, val_set, variant: str, seeds: int, cfg: Prob
     """Every probe kind x seed ``0..seeds-1`` on the frozen encoder of ``detector``."""
     tr_x, tr_y = encoder_features(detector, train_set)
     va_x, va_y = encoder_features(detector, val_set)
+    rank = effective_rank(va_x)
     tr_x, va_x = standardise(tr_x, va_x)
     out = []
     for kind in PROBES:
@@ -155,7 +180,7 @@ def run_probes(detector, train_set, val_set, variant: str, seeds: int, cfg: Prob
             probe = train_probe(kind, tr_x, tr_y, cfg, seed=s)
             with torch.no_grad():
                 out.append(ProbeResult(variant, kind, s, 100 * iou(probe(va_x)[:, 0], va_y, cfg.threshold),
-                                       100 * iou(probe(tr_x)[:, 0], tr_y, cfg.threshold)))
+                                       100 * iou(probe(tr_x)[:, 0], tr_y, cfg.threshold), rank))
     return out
 
 

@@ -127,16 +127,20 @@ def render_probes(probes: Sequence, budget: Budget) -> str:
              f"statistics); a probe trained for {cfg.steps} Adam steps (lr {cfg.lr}) on the "
              "training keyframes predicts which BEV cells lie inside a GT box (any class); IoU (%) of the cells with "
              f"probability > {cfg.threshold} on the held-out keyframes (training-set IoU in brackets). Seeds are the "
-             "probe's initialisation; the random encoder is the detector's initialisation at seed 0.", "",
-             "| encoder | " + " | ".join(f"{k} probe" for k in PROBES) + " | seeds |",
-             "|---|" + "---|" * len(PROBES) + "---|"]
+             "probe's initialisation; the random encoder is the detector's initialisation at seed 0. Feature rank: "
+             "the effective rank of the raw held-out features (exp of the entropy of their normalised squared "
+             "singular values; out of the encoder's channels).", "",
+             "| encoder | " + " | ".join(f"{k} probe" for k in PROBES) + " | feature rank | seeds |",
+             "|---|" + "---|" * len(PROBES) + "---|---|"]
     for name in names:
         cells = []
         for k in PROBES:
             sel = [p for p in probes if p.variant == name and p.probe == k]
             cells.append(f"{_cell([p.val_iou for p in sel])} ({mean_std([p.train_iou for p in sel])[0]:.1f})")
         seeds = len({p.seed for p in probes if p.variant == name})
-        lines.append(f"| {variant(name).label} | " + " | ".join(cells) + f" | {seeds} |")
+        rank = next((p.feature_rank for p in probes if p.variant == name), math.nan)
+        rank_cell = "—" if math.isnan(rank) else f"{rank:.2f}"
+        lines.append(f"| {variant(name).label} | " + " | ".join(cells) + f" | {rank_cell} | {seeds} |")
     lines.append("")
     for name in (n for n in names if n != "scratch" and "scratch" in names):
         for k in PROBES:
