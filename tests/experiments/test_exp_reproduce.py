@@ -135,3 +135,21 @@ def test_run_stopped_before_its_first_checkpoint_is_restarted(smoke, tmp_path):
     (run / "metrics.jsonl").write_text('{"event": "start"}\n')
     assert rep.ensure_finetune(job) is not None and rep.actions == [(job.rel_dir, "new")]
     assert checkpoint_step(run) == 1
+
+
+def test_report_only_trains_nothing_and_lists_what_is_missing(smoke, tmp_path):
+    # a copy of the finished smoke folder with one fine-tuning run and one probe removed
+    out = tmp_path / "partial"
+    shutil.copytree(smoke, out)
+    job = FinetuneJob("detection", "unim2ae", 1.0, 0)
+    shutil.rmtree(out / job.rel_dir)
+    (out / "probe" / "scratch.json").unlink()
+    before = _metrics_files(out)
+    outcome = reproduce("smoke", out, data=str(smoke / "data"), report_only=True, log=lambda _: None)
+    assert _metrics_files(out) == before and not (out / job.rel_dir).exists()  # nothing trained
+    assert (job.rel_dir, "new") in outcome.actions
+    assert len(outcome.rows) == 19  # every complete run is still reported
+    text = (out / "report.md").read_text()
+    assert "Not complete yet" in text and f"# not complete: {job.rel_dir} (new)" in text
+    assert "# not complete: probe/scratch.json (frozen probe)" in text
+    assert "unim2ae reproduce --budget smoke --out" in text

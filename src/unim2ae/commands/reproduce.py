@@ -25,6 +25,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--only", nargs="+", choices=tuple(TABLES), default=None, metavar="TABLE",
                         help=f"tables to run (default: the budget's set); known: {', '.join(TABLES)}")
     parser.add_argument("--seeds", type=int, default=None, help="fine-tuning seeds per row (default: the budget's)")
+    parser.add_argument("--report-only", action="store_true",
+                        help="train nothing: evaluate and report the runs that are complete, list the others")
 
 
 def run(args) -> int:
@@ -35,7 +37,8 @@ def run(args) -> int:
     from unim2ae.experiments.pipeline import reproduce
 
     try:
-        outcome = reproduce(args.budget, args.out, data=args.data, only=args.only or (), seeds=args.seeds)
+        outcome = reproduce(args.budget, args.out, data=args.data, only=args.only or (), seeds=args.seeds,
+                            report_only=args.report_only)
     except (ValueError, FileNotFoundError) as e:
         if isinstance(e, ConfigError):
             raise

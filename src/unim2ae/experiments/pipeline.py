@@ -26,8 +26,11 @@ class Outcome:
 
 
 def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, only: Sequence[str] = (),
-              seeds: int | None = None, log: Callable[[str], None] = print) -> Outcome:
-    """Run (or, for ``full``, write the commands of) every run the chosen tables need, then report."""
+              seeds: int | None = None, report_only: bool = False, log: Callable[[str], None] = print) -> Outcome:
+    """Run (or, for ``full``, write the commands of) every run the chosen tables need, then report.
+
+    ``report_only``: train, pre-train and probe nothing; evaluate the complete runs that need it and report them,
+    listing the incomplete ones (a look at a reproduction still in progress, or one stopped early)."""
     start = time.perf_counter()
     budget = get_budget(budget_name)
     out = Path(out)
@@ -49,13 +52,22 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
     plan = make_plan(budget, tables, seeds)
     log(f"reproduce: budget {budget.name}, tables {', '.join(tables)}: {len(plan.pretrain)} pre-trainings, "
         f"{len(plan.finetune)} fine-tunings")
-    rep = Reproduction(budget, out, train, val, gt_database=gt_database, log=log)
+    rep = Reproduction(budget, out, train, val, gt_database=gt_database, log=log, train_missing=not report_only)
     rows = rep.run(plan)
     probes = []
     if budget.probe is not None and budget.in_process:
         for name in ("scratch", *(v for v in plan.pretrain if variant(v).has_lidar)):
-            probes += rep.ensure_probe(name, seeds)
+            if report_only:
+                found = rep.stored_probe(name, seeds)
+                probes += found
+                if not found:
+                    rep.missing.append(f"{rep.probe_path(name).relative_to(out)} (frozen probe)")
+            else:
+                probes += rep.ensure_probe(name, seeds)
     pending += rep.commands
+    if rep.missing:
+        again = f"unim2ae reproduce --budget {budget.name} --out {out}" + (f" --only {' '.join(only)}" if only else "")
+        pending += [f"# not complete: {m}" for m in rep.missing] + [again]
     if pending:
         (out / "commands.sh").write_text("#!/bin/sh\nset -e\n" + "\n".join(pending) + "\n")
         log(f"reproduce: {len(pending)} commands to run are in {out / 'commands.sh'}")

@@ -131,8 +131,10 @@ class Reproduction:
     val: Source
     gt_database: str = ""
     log: Callable[[str], None] = print
+    train_missing: bool = True  # False (``--report-only``): report what is complete, train nothing
     actions: list[tuple[str, str]] = field(default_factory=list)
     commands: list[str] = field(default_factory=list)
+    missing: list[str] = field(default_factory=list)  # runs left incomplete by ``train_missing=False``
 
     # -- helpers
     def _main(self, argv: list[str], what: str) -> None:
@@ -153,6 +155,9 @@ class Reproduction:
         self.actions.append((str(run_dir.relative_to(self.out)), state))
         if state == "complete":
             self.log(f"reproduce: {run_dir.relative_to(self.out)}: complete, skipped")
+            return state
+        if not self.train_missing:
+            self.missing.append(f"{run_dir.relative_to(self.out)} ({state})")
             return state
         if state == "partial":
             argv = [kind, "--resume", str(run_dir), *length]
@@ -186,6 +191,8 @@ class Reproduction:
         export = self.export_path(name)
         if state != "complete" and not b.in_process:  # the commands go on to export the run they train
             self.commands.append(f"python -m unim2ae export --checkpoint {run} --out {export}")
+            return export
+        if state != "complete" and not self.train_missing:
             return export
         step = checkpoint_step(run)
         manifest = export.with_suffix(".json")
@@ -241,6 +248,19 @@ class Reproduction:
     def probe_path(self, name: str) -> Path:
         return self.out / "probe" / f"{name}.json"
 
+    def stored_probe(self, name: str, seeds: int):
+        """The stored frozen-probe results of ``name`` when they are current (this protocol, newer than the
+        export, ``seeds`` seeds), else ``[]``; computes nothing."""
+        from unim2ae.experiments import probe
+
+        v, path = variant(name), self.probe_path(name)
+        export = self.export_path(name) if v.pretrained else None
+        if not path.is_file() or (export is not None and (not export.is_file()
+                                                         or path.stat().st_mtime < export.stat().st_mtime)):
+            return []
+        results = probe.read_results(path)
+        return [r for r in results if r.seed < seeds] if len({r.seed for r in results}) >= seeds else []
+
     def ensure_probe(self, name: str, seeds: int):
         """The frozen-probe results of variant ``name`` (its export, or a random encoder for ``scratch``);
         recomputed only when missing, older than the export, or with fewer seeds."""
@@ -251,11 +271,10 @@ class Reproduction:
 
         b, v, path = self.budget, variant(name), self.probe_path(name)
         export = self.export_path(name) if v.pretrained else None
-        if path.is_file() and (export is None or path.stat().st_mtime >= export.stat().st_mtime):
-            results = probe.read_results(path)
-            if len({r.seed for r in results}) >= seeds:
-                self.actions.append((str(path.relative_to(self.out)), "complete"))
-                return [r for r in results if r.seed < seeds]
+        found = self.stored_probe(name, seeds)
+        if found:
+            self.actions.append((str(path.relative_to(self.out)), "complete"))
+            return found
         self.actions.append((str(path.relative_to(self.out)), "new"))
         overrides = [f"--{o}" for o in b.finetune_overrides if o.startswith("model.")]
         cfg = resolve(b.base_preset, DataSource(self.train.root, self.train.version, self.train.split),
