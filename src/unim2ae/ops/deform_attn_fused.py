@@ -8,9 +8,9 @@ dtypes are computed in fp32).
 
 The kernel is compiled on first use with the C++ toolchain PyTorch's extension loader finds (``g++``/``c++`` and
 ``ninja``), into PyTorch's extension cache (``$TORCH_EXTENSIONS_DIR``, by default
-``~/.cache/torch_extensions``; about 15 s once on this 2-core machine, then loaded in milliseconds). :func:`available` says
-whether it built; when it cannot (no compiler, ``UNIM2AE_NO_FUSED=1``), the op falls back to the eager
-``gather`` path with one warning, so a machine without a toolchain runs the same model, slower.
+``~/.cache/torch_extensions``; about 15 s once on this 2-core machine, then loaded in milliseconds).
+:func:`available` says whether it built; when it cannot (no compiler, ``UNIM2AE_NO_FUSED=1``), the op falls back
+to the eager ``gather`` path with one warning, so a machine without a toolchain runs the same model, slower.
 """
 
 from __future__ import annotations
