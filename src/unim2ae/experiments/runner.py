@@ -156,9 +156,6 @@ class Reproduction:
         if state == "complete":
             self.log(f"reproduce: {run_dir.relative_to(self.out)}: complete, skipped")
             return state
-        if not self.train_missing:
-            self.missing.append(f"{run_dir.relative_to(self.out)} ({state})")
-            return state
         if state == "partial":
             argv = [kind, "--resume", str(run_dir), *length]
         else:  # a folder left without any checkpoint (stopped before the first one) holds nothing to keep
@@ -166,6 +163,9 @@ class Reproduction:
             argv = [kind, *new_args, "--out", str(run_dir), *(["--overwrite"] if fresh else []), *length]
         if not self.budget.in_process:
             self.commands.append(f"{self.budget.torchrun} {' '.join(argv)}")
+            return state
+        if not self.train_missing:  # --report-only: list it, train nothing
+            self.missing.append(f"{run_dir.relative_to(self.out)} ({state})")
             return state
         self._main(argv, f"{kind} {run_dir}")
         if run_state(run_dir, target) != "complete":
