@@ -66,7 +66,8 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
                 probes += rep.ensure_probe(name, seeds)
     pending += rep.commands
     if rep.missing:
-        again = f"unim2ae reproduce --budget {budget.name} --out {out}" + (f" --only {' '.join(only)}" if only else "")
+        again = (f"unim2ae reproduce --budget {budget.name} --out {out}" + (f" --only {' '.join(only)}" if only else "")
+                 + (f" --seeds {seeds}" if seeds != budget.seeds else ""))
         pending += [f"# not complete: {m}" for m in rep.missing] + [again]
     if pending:
         (out / "commands.sh").write_text("#!/bin/sh\nset -e\n" + "\n".join(pending) + "\n")
