@@ -246,3 +246,21 @@ def test_fused_falls_back_to_gather_with_a_warning_when_it_cannot_build(monkeypa
         monkeypatch.delenv(deform_attn_fused.DISABLE_ENV)
         deform_attn_fused._load.cache_clear()
         deform_attn_fused._warn_fallback.cache_clear()
+
+
+@needs_fused
+def test_fused_op_refuses_shapes_that_would_read_out_of_bounds():
+    from unim2ae.ops.deform_attn import level_tensors
+
+    value, shapes, starts, loc, attn = _inputs(3)
+    shapes_t = tuple(map(tuple, shapes.tolist()))
+    sizes, level_start, _ = level_tensors(shapes_t, torch.device("cpu"))
+    heads_first = value.permute(0, 2, 1, 3).contiguous()
+    op = torch.ops.unim2ae_deform_attn.forward
+    assert op(heads_first, sizes, level_start, loc, attn).shape == (2, 5, 2, 3)
+    with pytest.raises(RuntimeError, match="outside value's S"):
+        op(heads_first[:, :, :-1].contiguous(), sizes, level_start, loc, attn)  # one key short
+    with pytest.raises(RuntimeError, match="value's B and H"):
+        op(heads_first[:, :1].contiguous(), sizes, level_start, loc, attn)  # one head short
+    with pytest.raises(RuntimeError, match="weights"):
+        op(heads_first, sizes, level_start, loc, attn[:, :, :, :, :1].contiguous())

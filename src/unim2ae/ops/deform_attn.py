@@ -366,24 +366,26 @@ def deform_attn_gather(
     )
 
 
-def _compiled(value, spatial_shapes, level_start, sampling_locations, attention_weights) -> torch.Tensor:
+def _checked_core(core, value, spatial_shapes, level_start, sampling_locations, attention_weights) -> torch.Tensor:
+    """Check the inputs, promote them to one dtype and call ``core(value, shapes, locations, weights)``."""
+    shapes = static_shapes(spatial_shapes)
+    _check(value, shapes, level_start, sampling_locations, attention_weights)
+    dtype = torch.promote_types(value.dtype, sampling_locations.dtype)
+    return core(value.to(dtype), shapes, sampling_locations.to(dtype), attention_weights.to(dtype))
+
+
+def _compiled(*args) -> torch.Tensor:
     """``impl="compiled"``: the gather formulation through ``torch.compile`` (:mod:`.deform_attn_compiled`)."""
     from unim2ae.ops.deform_attn_compiled import deform_attn_compiled
 
-    shapes = static_shapes(spatial_shapes)
-    _check(value, shapes, level_start, sampling_locations, attention_weights)
-    dtype = torch.promote_types(value.dtype, sampling_locations.dtype)
-    return deform_attn_compiled(value.to(dtype), shapes, sampling_locations.to(dtype), attention_weights.to(dtype))
+    return _checked_core(deform_attn_compiled, *args)
 
 
-def _fused(value, spatial_shapes, level_start, sampling_locations, attention_weights) -> torch.Tensor:
+def _fused(*args) -> torch.Tensor:
     """``impl="fused"``: the C++ CPU kernel (:mod:`.deform_attn_fused`; the gather path where it cannot build)."""
     from unim2ae.ops.deform_attn_fused import deform_attn_fused
 
-    shapes = static_shapes(spatial_shapes)
-    _check(value, shapes, level_start, sampling_locations, attention_weights)
-    dtype = torch.promote_types(value.dtype, sampling_locations.dtype)
-    return deform_attn_fused(value.to(dtype), shapes, sampling_locations.to(dtype), attention_weights.to(dtype))
+    return _checked_core(deform_attn_fused, *args)
 
 
 def deform_attn(

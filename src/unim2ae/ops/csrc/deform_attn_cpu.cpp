@@ -134,6 +134,25 @@ void check_inputs(const at::Tensor& value, const at::Tensor& spatial_shapes, con
   TORCH_CHECK(value.scalar_type() == loc.scalar_type() && value.scalar_type() == attn.scalar_type(),
               "deform_attn fused: value, locations and weights must share a dtype");
   TORCH_CHECK(loc.size(5) == 2 || loc.size(5) == 3, "deform_attn fused: 2 or 3 coordinates");
+  // the loops index value, locations and weights from these sizes: a mismatch would read out of bounds
+  const int64_t B = value.size(0), H = value.size(1), S = value.size(2), Lv = loc.size(3);
+  TORCH_CHECK(loc.size(0) == B && loc.size(2) == H, "deform_attn fused: locations must be (B, Q, H, Lv, K, d) "
+              "with value's B and H (value is head-major (B, H, S, Dh))");
+  TORCH_CHECK(attn.sizes() == loc.sizes().slice(0, 5), "deform_attn fused: weights must be locations[..., 0]-shaped");
+  TORCH_CHECK(spatial_shapes.dim() == 2 && spatial_shapes.size(0) == Lv && spatial_shapes.size(1) == loc.size(5) &&
+                  spatial_shapes.scalar_type() == at::kLong,
+              "deform_attn fused: spatial_shapes must be int64 (Lv, d) matching the locations");
+  TORCH_CHECK(level_start.dim() == 1 && level_start.size(0) == Lv && level_start.scalar_type() == at::kLong,
+              "deform_attn fused: level_start must be int64 (Lv,)");
+  const at::Tensor shapes_c = spatial_shapes.contiguous(), starts_c = level_start.contiguous();
+  auto shp = shapes_c.accessor<int64_t, 2>();
+  auto st = starts_c.accessor<int64_t, 1>();
+  for (int64_t l = 0; l < Lv; ++l) {
+    int64_t n = 1;
+    for (int64_t a = 0; a < shapes_c.size(1); ++a) n *= shp[l][a];
+    TORCH_CHECK(st[l] >= 0 && st[l] + n <= S, "deform_attn fused: level ", l, " (keys ", st[l], " + ", n,
+                ") lies outside value's S = ", S);
+  }
 }
 
 template <typename scalar_t, int D>
