@@ -37,6 +37,38 @@ def test_override_errors_name_the_key(bad):
     assert bad.split("=")[0].split(".")[0] in str(e.value) or "key.path=value" in str(e.value)
 
 
+@dataclass(frozen=True)
+class Linked:
+    """Two values that must agree (like the last VFE channel and the SST width)."""
+
+    width: int = 32
+    channels: tuple[int, ...] = (16, 32)
+
+    def __post_init__(self):
+        if self.channels[-1] != self.width:
+            raise ValueError(f"last channel {self.channels[-1]} must equal width {self.width}")
+
+
+@dataclass(frozen=True)
+class Holder:
+    linked: Linked = field(default_factory=Linked)
+
+
+@pytest.mark.parametrize("order", [0, 1])
+def test_overrides_that_change_together_apply_in_any_order(order):
+    items = ["linked.channels=[16,64]", "linked.width=64"]
+    cfg = apply_overrides(Holder(), items if order == 0 else items[::-1])
+    assert cfg.linked == Linked(64, (16, 64))
+    assert Holder().linked.width == 32  # original untouched
+
+
+def test_overrides_that_contradict_are_a_config_error_naming_them():
+    with pytest.raises(ConfigError, match="linked.width.*last channel 32 must equal width 64"):
+        apply_overrides(Holder(), ["linked.width=64"])
+    with pytest.raises(ConfigError, match="linked.*last channel"):  # also from a file / dict
+        from_dict(Holder, {"linked": {"width": 8}})
+
+
 def test_yaml_round_trip(tmp_path):
     cfg = apply_overrides(Outer(), ["inner.name=x", "steps=7"])
     dump_yaml(cfg, tmp_path / "c.yaml")

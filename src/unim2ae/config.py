@@ -163,31 +163,50 @@ def from_dict(cls: type[T], data: dict, where: str = "") -> T:
     if unknown:
         raise ConfigError(f"{where or cls.__name__}: unknown key(s) {sorted(unknown)}; known: {sorted(names)}")
     kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in data.items()}
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (ValueError, TypeError) as e:  # a __post_init__ check: the values do not fit together
+        raise ConfigError(f"{where}: {e}" if where else str(e)) from e
 
 
 def apply_overrides(cfg: T, overrides: list[str]) -> T:
-    """Return a copy of ``cfg`` with ``a.b.c=value`` overrides applied (values parsed as YAML scalars)."""
+    """Return a copy of ``cfg`` with ``a.b.c=value`` overrides applied (values parsed as YAML scalars).
+
+    Every override is set first and the config is built once, so values that must change together
+    (``model.lidar.vfe_channels=[16,64] model.lidar.d_model=64``) may come in any order; each key and value is
+    checked as it is set, the combination when the config is built."""
+    if not overrides:
+        return cfg
+    data = to_dict(cfg)
+    keys = []
     for item in overrides:
         item = item[2:] if item.startswith("--") else item
         if "=" not in item:
             raise ConfigError(f"override {item!r} must look like key.path=value")
         key, raw = item.split("=", 1)
-        cfg = _set(cfg, key.split("."), yaml.safe_load(raw) if raw != "" else "", key)
-    return cfg
+        _set(data, type(cfg), key.split("."), yaml.safe_load(raw) if raw != "" else "", key)
+        keys.append(key)
+    try:
+        return from_dict(type(cfg), data)
+    except ConfigError as e:
+        raise ConfigError(f"overrides {', '.join(keys)}: {e}") from e
 
 
-def _set(cfg: Any, path: list[str], value: Any, full: str) -> Any:
-    if not dataclasses.is_dataclass(cfg):
-        raise ConfigError(f"override {full}: {path[0]!r} is not inside a config section")
-    names = {f.name for f in dataclasses.fields(cfg)}
+def _set(data: dict, cls: type, path: list[str], value: Any, full: str) -> None:
+    """Set ``path`` in ``data`` (the dict form of a ``cls`` config) to ``value`` coerced to the field's type."""
+    names = {f.name for f in dataclasses.fields(cls)}
     if path[0] not in names:
         raise ConfigError(f"override {full}: unknown key {path[0]!r}; known: {sorted(names)}")
+    hint = _hints(cls)[path[0]]
     if len(path) == 1:
-        new = _coerce(value, _hints(type(cfg))[path[0]], full)
-    else:
-        new = _set(getattr(cfg, path[0]), path[1:], value, full)
-    return dataclasses.replace(cfg, **{path[0]: new})
+        data[path[0]] = to_dict(_coerce(value, hint, full))
+        return
+    sections = [t for t in (hint, *typing.get_args(hint)) if isinstance(t, type) and dataclasses.is_dataclass(t)]
+    if not sections or not isinstance(data[path[0]], dict):
+        raise ConfigError(f"override {full}: {path[1]!r} is not inside a config section")
+    _set(data[path[0]], sections[0], path[1:], value, full)
 
 
 def dump_yaml(cfg: Any, path: str | Path) -> None:

@@ -86,6 +86,9 @@ def test_bad_override_and_missing_resume_are_clear_errors(demo_root, tmp_path, c
     assert "no_such_key" in capsys.readouterr().err
     assert main(base + ["--train.lr=fast"]) == 2
     assert "train.lr" in capsys.readouterr().err
+    assert main(base + ["--model.lidar.d_model=64"]) == 2  # values that contradict: a config error, not internal
+    err = capsys.readouterr().err
+    assert "model.lidar.d_model" in err and "vfe channel" in err and "internal" not in err
     assert main(["pretrain", "--resume", str(tmp_path / "nothing")]) == 2
 
 
