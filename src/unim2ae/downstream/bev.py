@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from unim2ae.ops.scatter import scatter_to_volume
+from unim2ae.ops.volume_conv import VolumeConv3d
 
 
 # ---- sparse tokens -> dense grid ---------------------------------------------------------------------
@@ -61,7 +62,7 @@ def tokens_to_bev(
 
 # ---- layers ------------------------------------------------------------------------------------------
 def _conv_bn_relu(dims: int, cin: int, cout: int, bn_eps: float, bn_momentum: float, **conv_kw) -> nn.Sequential:
-    conv = {2: nn.Conv2d, 3: nn.Conv3d}[dims]
+    conv = {2: nn.Conv2d, 3: VolumeConv3d}[dims]
     norm = {2: nn.BatchNorm2d, 3: nn.BatchNorm3d}[dims]
     return nn.Sequential(
         conv(cin, cout, bias=False, **conv_kw), norm(cout, eps=bn_eps, momentum=bn_momentum), nn.ReLU()

@@ -15,6 +15,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from unim2ae.ops.volume_conv import VolumeConv3d
+
 
 class ConvFuser(nn.Module):
     """``forward(camera [B, C_cam, X, Y], lidar [B, C_lidar, X, Y]) -> [B, out, X, Y]`` (BN default eps/momentum)."""
@@ -39,7 +41,7 @@ class VolumeDeblock(nn.Sequential):
     (official ``deblock_lidar`` / ``deblock_camera``, PyTorch default init)."""
 
     def __init__(self, cin: int, cout: int, groups: int):
-        super().__init__(nn.Conv3d(cin, cout, 3, stride=2, padding=1, bias=False), nn.GroupNorm(groups, cout),
+        super().__init__(VolumeConv3d(cin, cout, 3, stride=2, padding=1, bias=False), nn.GroupNorm(groups, cout),
                          nn.ReLU(inplace=True))
 
 

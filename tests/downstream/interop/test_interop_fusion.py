@@ -8,6 +8,7 @@ the paper-size names and shapes are committed as ``official_{bevfusion_sst,unim2
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 from pathlib import Path
@@ -112,7 +113,10 @@ def test_the_mapped_modules_compute_what_the_official_ones_compute(mapped_pair):
     Z = cfg.lidar.grid.grid_size[2]
     v = torch.randn(2, cfg.lidar.d_model, X, Y, Z)
     torch.testing.assert_close(model.deblock_lidar(v), official.deblock_lidar(v))
-    torch.testing.assert_close(model.attached(v), _official_attached(official, v))
+    # float64: the randomised BN statistics (small running variances) amplify fp32 rounding through three
+    # conv-BN layers beyond the fp32 tolerance, whatever order a convolution sums in
+    ours64, official64 = copy.deepcopy(model.attached).double(), copy.deepcopy(official).double()
+    torch.testing.assert_close(ours64(v.double()), _official_attached(official64, v.double()))
     fl, fc = torch.randn(2, 2, cfg.fusion.volume_dim, X, Y, 1).unbind(0)
     want = official.deblock_fusion(torch.cat(torch.cat([fl, fc], 1).unbind(-1), 1))
     torch.testing.assert_close(model.deblock_fusion(fl, fc), want)

@@ -22,6 +22,7 @@ from torch import nn
 from unim2ae.downstream.camera.bev_pool import frustum_cells, lift_splat
 from unim2ae.downstream.camera.config import LSSConfig
 from unim2ae.downstream.camera.frustum import frustum, frustum_to_lidar
+from unim2ae.ops.volume_conv import VolumeConv3d
 
 
 def downsample_stack(channels: int, factor: int, dims: int, bn_momentum: float = 0.1) -> nn.Module:
@@ -29,7 +30,7 @@ def downsample_stack(channels: int, factor: int, dims: int, bn_momentum: float =
     BatchNorm3d when ``dims == 3`` (the volume variant of the MMIM segmentation model)."""
     if factor == 1:
         return nn.Identity()
-    conv, bn = (nn.Conv2d, nn.BatchNorm2d) if dims == 2 else (nn.Conv3d, nn.BatchNorm3d)
+    conv, bn = (nn.Conv2d, nn.BatchNorm2d) if dims == 2 else (VolumeConv3d, nn.BatchNorm3d)
     layers: list[nn.Module] = []
     for stride in (1, factor, 1):
         layers += [conv(channels, channels, 3, stride=stride, padding=1, bias=False),

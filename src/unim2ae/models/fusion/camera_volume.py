@@ -25,6 +25,7 @@ from unim2ae.models.fusion.config import FusionConfig
 from unim2ae.models.fusion.deformable import DeformableAttention
 from unim2ae.models.fusion.to_tokens import feature_stride
 from unim2ae.ops.scatter import accumulation_dtype
+from unim2ae.ops.volume_conv import VolumeConv3d, VolumeConvTranspose3d
 
 
 # ---- geometry ----------------------------------------------------------------------------------
@@ -120,7 +121,7 @@ class VolumeLayer(nn.Module):
         self.norm2 = nn.LayerNorm(D)
         self.conv = nn.Sequential(*[
             m for _ in range(2)
-            for m in (nn.Conv3d(D, D, 3, padding=1, bias=False), nn.GroupNorm(cfg.norm_groups, D), nn.ReLU(True))
+            for m in (VolumeConv3d(D, D, 3, padding=1, bias=False), nn.GroupNorm(cfg.norm_groups, D), nn.ReLU(True))
         ])
 
     def forward(self, x, keys, hits, map_hw, grid_xyz):
@@ -154,9 +155,9 @@ class CameraToVolume(nn.Module):
         self.queries = nn.Embedding(camera_grid.num_cells, D)  # N(0, 1) as official
         self.layers = nn.ModuleList(VolumeLayer(cfg) for _ in range(cfg.camera_layers))
         self.deblock = nn.Sequential(
-            nn.ConvTranspose3d(D, D, kernel_size=up, stride=up, bias=False), nn.GroupNorm(cfg.norm_groups, D),
+            VolumeConvTranspose3d(D, D, kernel_size=up, stride=up, bias=False), nn.GroupNorm(cfg.norm_groups, D),
             nn.ReLU(inplace=True),
-            nn.Conv3d(D, cfg.volume_dim, 3, padding=1, bias=False), nn.GroupNorm(cfg.norm_groups, cfg.volume_dim),
+            VolumeConv3d(D, cfg.volume_dim, 3, padding=1, bias=False), nn.GroupNorm(cfg.norm_groups, cfg.volume_dim),
             nn.ReLU(inplace=True),
         )
         self.register_buffer("anchors", query_anchors(camera_grid, cfg.camera_z_anchors), persistent=False)

@@ -12,6 +12,7 @@ from torch import nn
 
 from unim2ae.geometry.voxel_grid import VoxelGrid
 from unim2ae.ops.scatter import scatter_mean_to_volume
+from unim2ae.ops.volume_conv import VolumeConv3d
 
 
 class LidarToVolume(nn.Module):
@@ -20,7 +21,7 @@ class LidarToVolume(nn.Module):
     def __init__(self, in_dim: int, out_dim: int, norm_groups: int, voxel_grid: VoxelGrid, volume_grid: VoxelGrid):
         super().__init__()
         self.voxel_grid, self.volume_grid = voxel_grid, volume_grid
-        self.conv = nn.Conv3d(in_dim, out_dim, kernel_size=3, padding=1, bias=False)
+        self.conv = VolumeConv3d(in_dim, out_dim, kernel_size=3, padding=1, bias=False)
         self.norm = nn.GroupNorm(norm_groups, out_dim)
 
     def forward(self, feats: torch.Tensor, coords_bzyx: torch.Tensor, batch_size: int) -> torch.Tensor:

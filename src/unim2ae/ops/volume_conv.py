@@ -1,0 +1,77 @@
+"""3-D convolutions over x-major volumes ``[B, C, X, Y, Z]`` computed with ``z`` as the depth axis.
+
+Every volume of the model is x-major with a short ``z`` (1-2 layers) last. oneDNN, which runs CPU convolutions,
+vectorises along the last (width) axis; with ``Z`` there, a 3^3 convolution of ``[1, 256, 100, 100, 1]`` took
+2.6 s backward under CPU bf16 autocast and 0.08 s with the axes as ``[B, C, Z, X, Y]`` (fp32 forward 0.77 vs
+0.14 s; docs/performance.md). :class:`VolumeConv3d` and :class:`VolumeConvTranspose3d` are ``nn.Conv3d`` /
+``nn.ConvTranspose3d`` with the same parameters, state-dict keys and weight layout ``[out, in, kx, ky, kz]`` (so
+checkpoints and the official weight import are unchanged) whose forward permutes the input, the weight and the
+per-axis arguments to ``(z, x, y)``, convolves, and permutes back: the same function (a convolution commutes
+with a consistent permutation of its spatial axes), summed in another order. The plain ``nn`` modules are the
+reference of the parity tests. The output is contiguous x-major, as the reference's.
+
+The permuted path is taken for fp32 / fp64 on the CPU only. Under CPU bf16 autocast it would be the fastest
+(0.08 vs 2.6 s above), but oneDNN's bf16 weight gradient of a 3^3 convolution over ``[Z, 64, 64]`` (Z 1-4, any
+channel count tried) is non-finite in torch 2.13 (``[Z, 32, 32]``, ``[Z, 48, 48]`` and the x-major ``[64, 64, Z]``
+are fine), so low-precision inputs and autocast keep the plain module's computation. On other devices the plain
+module runs too (cuDNN's choice of layout is not measured yet).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+_TO_ZXY = (0, 1, 4, 2, 3)  # [B, C, X, Y, Z] -> [B, C, Z, X, Y] (and a weight's [o, i, kx, ky, kz] alike)
+_TO_XYZ = (0, 1, 3, 4, 2)
+
+
+def z_first(x: torch.Tensor) -> bool:
+    """Whether the permuted computation is used for input ``x``: fp32 / fp64 on the CPU, outside autocast."""
+    return x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64) and not torch.is_autocast_enabled("cpu")
+
+
+def _zxy(t: tuple[int, int, int]) -> tuple[int, int, int]:
+    """A per-axis ``(x, y, z)`` argument in the permuted order ``(z, x, y)``."""
+    return (t[2], t[0], t[1])
+
+
+class VolumeConv3d(nn.Conv3d):
+    """``nn.Conv3d`` on ``[B, C, X, Y, Z]`` volumes, computed as ``[B, C, Z, X, Y]`` where :func:`z_first`
+    (zero padding only)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        if self.padding_mode != "zeros" or isinstance(self.padding, str):
+            raise ValueError(f"VolumeConv3d: only numeric zero padding, got {self.padding_mode!r} / {self.padding!r}")
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() != 5:
+            raise ValueError(f"VolumeConv3d: expected [B, C, X, Y, Z], got {tuple(x.shape)}")
+        if not z_first(x):
+            return super().forward(x)
+        y = F.conv3d(x.permute(_TO_ZXY), self.weight.permute(_TO_ZXY), self.bias, _zxy(self.stride),
+                     _zxy(self.padding), _zxy(self.dilation), self.groups)
+        return y.permute(_TO_XYZ).contiguous()
+
+
+class VolumeConvTranspose3d(nn.ConvTranspose3d):
+    """``nn.ConvTranspose3d`` on ``[B, C, X, Y, Z]`` volumes, computed as ``[B, C, Z, X, Y]`` where
+    :func:`z_first`."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        if self.padding_mode != "zeros":
+            raise ValueError(f"VolumeConvTranspose3d: only zero padding, got {self.padding_mode!r}")
+
+    def forward(self, x: torch.Tensor, output_size: list[int] | None = None) -> torch.Tensor:
+        if x.dim() != 5:
+            raise ValueError(f"VolumeConvTranspose3d: expected [B, C, X, Y, Z], got {tuple(x.shape)}")
+        if output_size is not None:
+            raise ValueError("VolumeConvTranspose3d: output_size is not supported; set output_padding")
+        if not z_first(x):
+            return super().forward(x)
+        y = F.conv_transpose3d(x.permute(_TO_ZXY), self.weight.permute(_TO_ZXY), self.bias, _zxy(self.stride),
+                               _zxy(self.padding), _zxy(self.output_padding), self.groups, _zxy(self.dilation))
+        return y.permute(_TO_XYZ).contiguous()
