@@ -4,6 +4,7 @@ import pytest
 import torch
 from torch import nn
 
+from unim2ae.ops import volume_conv
 from unim2ae.ops.volume_conv import VolumeConv3d, VolumeConvTranspose3d, z_first
 
 CONV_CASES = [
@@ -17,6 +18,12 @@ TRANSPOSE_CASES = [
     dict(in_channels=4, out_channels=6, kernel_size=(3, 2, 1), stride=(2, 1, 1), padding=(1, 0, 0),
          output_padding=(1, 0, 0), bias=True),
 ]
+
+
+@pytest.fixture(autouse=True)
+def _permute_every_conv(monkeypatch):
+    """The parity tests run the permuted path at their small channel counts."""
+    monkeypatch.setattr(volume_conv, "Z_FIRST_MIN_CHANNELS", 1)
 
 
 def _pair(ref_cls, ours_cls, kw, seed=0):
@@ -112,3 +119,13 @@ def test_refuses_what_it_cannot_permute():
         VolumeConv3d(1, 1, 3, padding="same")
     with pytest.raises(ValueError, match=r"\[B, C, X, Y, Z\]"):
         VolumeConv3d(1, 1, 3)(torch.randn(1, 5, 5, 5))
+
+
+def test_below_the_channel_threshold_it_is_the_plain_convolution(monkeypatch):
+    monkeypatch.setattr(volume_conv, "Z_FIRST_MIN_CHANNELS", 256)
+    torch.manual_seed(3)
+    ref = nn.Conv3d(8, 8, 3, padding=1, bias=False)
+    ours = VolumeConv3d(8, 8, 3, padding=1, bias=False)
+    ours.load_state_dict(ref.state_dict())
+    x = torch.randn(1, 8, 6, 6, 2)
+    assert torch.equal(ours(x), ref(x))  # the same kernel, bit for bit

@@ -10,6 +10,13 @@ per-axis arguments to ``(z, x, y)``, convolves, and permutes back: the same func
 with a consistent permutation of its spatial axes), summed in another order. The plain ``nn`` modules are the
 reference of the parity tests. The output is contiguous x-major, as the reference's.
 
+Which layout is faster depends on the channel count (oneDNN picks its algorithm by shape). Measured fwd + bwd on
+one thread, plain vs permuted: 256 -> 256 over ``100 x 100 x 1`` 1.27 vs 0.92 s, 256 -> 192 over ``200 x 200 x 2``
+6.68 vs 4.92 s, but 128 -> 128 over ``100 x 100 x 1`` 0.24 vs 0.72 s, 192 -> 192 0.69 vs 1.09 s and 24-64 channels
+3-4x slower permuted. So :class:`VolumeConv3d` permutes only from :data:`Z_FIRST_MIN_CHANNELS` input channels
+(the paper preset's camera volume and its deblock); the transposed convolution was faster permuted at every
+size measured (256 channels 1.89 vs 1.25 s, 16 channels 0.014 vs 0.007 s).
+
 The permuted path is taken for fp32 / fp64 on the CPU only. Under CPU bf16 autocast it would be the fastest
 (0.08 vs 2.6 s above), but oneDNN's bf16 weight gradient of a 3^3 convolution over ``[Z, 64, 64]`` (Z 1-4, any
 channel count tried) is non-finite in torch 2.13 (``[Z, 32, 32]``, ``[Z, 48, 48]`` and the x-major ``[64, 64, Z]``
@@ -23,6 +30,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+Z_FIRST_MIN_CHANNELS = 256  # VolumeConv3d permutes from this many input channels (measured; see above)
 _TO_ZXY = (0, 1, 4, 2, 3)  # [B, C, X, Y, Z] -> [B, C, Z, X, Y] (and a weight's [o, i, kx, ky, kz] alike)
 _TO_XYZ = (0, 1, 3, 4, 2)
 
@@ -38,8 +46,8 @@ def _zxy(t: tuple[int, int, int]) -> tuple[int, int, int]:
 
 
 class VolumeConv3d(nn.Conv3d):
-    """``nn.Conv3d`` on ``[B, C, X, Y, Z]`` volumes, computed as ``[B, C, Z, X, Y]`` where :func:`z_first`
-    (zero padding only)."""
+    """``nn.Conv3d`` on ``[B, C, X, Y, Z]`` volumes, computed as ``[B, C, Z, X, Y]`` where :func:`z_first` and
+    from :data:`Z_FIRST_MIN_CHANNELS` input channels (zero padding only)."""
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -49,7 +57,7 @@ class VolumeConv3d(nn.Conv3d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() != 5:
             raise ValueError(f"VolumeConv3d: expected [B, C, X, Y, Z], got {tuple(x.shape)}")
-        if not z_first(x):
+        if self.in_channels < Z_FIRST_MIN_CHANNELS or not z_first(x):
             return super().forward(x)
         y = F.conv3d(x.permute(_TO_ZXY), self.weight.permute(_TO_ZXY), self.bias, _zxy(self.stride),
                      _zxy(self.padding), _zxy(self.dilation), self.groups)
