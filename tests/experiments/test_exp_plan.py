@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -66,6 +67,17 @@ def test_cpu_default_plan_is_seeds_times_fractions():
     assert len(plan.finetune) == 2 * len(BUDGETS["cpu"].fractions) * 3  # scratch and UniM2AE, each fraction, 3 seeds
     assert {j.seed for j in plan.finetune} == {0, 1, 2}
     assert {j.fraction for j in plan.finetune} == set(BUDGETS["cpu"].fractions) == {0.2, 1.0}
+
+
+def test_task_finetune_steps_override_only_their_task():
+    cpu = BUDGETS["cpu"]
+    # detection was measured to need 960 steps (docs/reproduce.md); segmentation keeps the budget's 480
+    assert cpu.finetune_steps_for("detection") == 960
+    assert cpu.finetune_steps_for("segmentation_fusion") == cpu.finetune_steps == 480
+    with pytest.raises(ValueError, match="unknown task 'detections'"):
+        dataclasses.replace(cpu, task_finetune_steps=(("detections", 10),))
+    with pytest.raises(ValueError, match="must be > 0"):
+        dataclasses.replace(cpu, task_finetune_steps=(("detection", 0),))
 
 
 def test_budget_folder_refuses_another_budget(tmp_path):

@@ -103,7 +103,8 @@ def test_smoke_rerun_skips_every_finished_run(smoke):
 
 @pytest.mark.slow
 def test_interrupted_finetuning_is_resumed(smoke, tmp_path):
-    budget = dataclasses.replace(BUDGETS["smoke"], finetune_steps=2)
+    # the detection length comes from task_finetune_steps, not finetune_steps
+    budget = dataclasses.replace(BUDGETS["smoke"], finetune_steps=1, task_finetune_steps=(("detection", 2),))
     train, val = sources(budget, tmp_path, str(smoke / "data"), log=lambda _: None)
     job = FinetuneJob("detection", "scratch", 1.0, 0)
     first = Reproduction(budget, tmp_path, train, val, log=lambda _: None)

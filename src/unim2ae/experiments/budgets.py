@@ -48,6 +48,8 @@ class Budget:
         preset: the name the report gives (``tiny``/``small``/``paper``); ``base_preset`` is the real preset.
         pretrain_steps / finetune_epochs / finetune_steps: run lengths (``0`` = the preset's); fine-tuning is
             the same schedule for every variant of a fraction (epochs over the kept keyframes, or fixed steps).
+        task_finetune_steps: ``(task, steps)`` pairs: the fine-tuning steps of those tasks (exact task names of
+            :data:`unim2ae.experiments.tasks.TASKS`) instead of ``finetune_steps``; every variant of the task gets them.
         fractions: label fractions of the data-efficiency table.
         world: the synthetic world written under ``OUT/data`` when ``--data`` is not given; None = nuScenes.
         default_tables: the tables run when ``--only`` is not given.
@@ -67,6 +69,7 @@ class Budget:
     pretrain_steps: int = 0
     finetune_epochs: int = 0
     finetune_steps: int = 0
+    task_finetune_steps: tuple[tuple[str, int], ...] = ()
     batch_size: int | None = None
     seeds: int = 1
     fractions: tuple[float, ...] = FRACTIONS
@@ -81,9 +84,23 @@ class Budget:
     probe: ProbeConfig | None = None
     notes: tuple[str, ...] = field(default_factory=tuple)
 
+    def __post_init__(self) -> None:
+        from unim2ae.experiments.tasks import TASKS
+
+        for task, steps in self.task_finetune_steps:
+            if task not in TASKS:
+                raise ValueError(f"budget {self.name!r}: task_finetune_steps names unknown task {task!r}; "
+                                 f"known: {', '.join(TASKS)}")
+            if steps <= 0:
+                raise ValueError(f"budget {self.name!r}: task_finetune_steps[{task!r}] must be > 0, got {steps}")
+
     @property
     def in_process(self) -> bool:
         return not self.torchrun
+
+    def finetune_steps_for(self, task: str) -> int:
+        """The fine-tuning steps of ``task`` (``0``: ``finetune_epochs`` or the preset's schedule)."""
+        return dict(self.task_finetune_steps).get(task, self.finetune_steps)
 
 
 ALL_TABLES = ("detection", "data_efficiency", "module_ablation", "masking_ratio", "z_layers", "detection_fusion",
@@ -103,7 +120,8 @@ BUDGETS: dict[str, Budget] = {
     ),
     "cpu": Budget(
         name="cpu", preset="small", base_preset="tiny", pretrain_overrides=SMALL_PRETRAIN_OVERRIDES,
-        finetune_overrides=SMALL_FINETUNE_OVERRIDES, pretrain_steps=300, finetune_steps=480, batch_size=2, seeds=3,
+        finetune_overrides=SMALL_FINETUNE_OVERRIDES, pretrain_steps=300, finetune_steps=480,
+        task_finetune_steps=(("detection", 960),), batch_size=2, seeds=3,
         fractions=(0.2, 1.0), world=CPU_WORLD, default_tables=("detection", "data_efficiency"),
         eval_class_range=25.0, probe=ProbeConfig(),
         notes=("the miniature: small models and a small synthetic world; directions, not magnitudes",),

@@ -232,7 +232,9 @@ def write_report(out: Path, budget: Budget, tables: Sequence[Table], rows: Seque
            f"{budget.eval_class_range:g} m"] if budget.eval_class_range > 0 else []),
         f"- run lengths: pre-training {budget.pretrain_steps or 'preset'} steps; fine-tuning "
         + (f"{budget.finetune_steps} steps" if budget.finetune_steps else f"{budget.finetune_epochs or 'preset'} "
-           "epochs over the kept keyframes") + f"; batch {budget.batch_size or 'preset'}",
+           "epochs over the kept keyframes")
+        + "".join(f" ({task}: {steps} steps)" for task, steps in budget.task_finetune_steps)
+        + f"; batch {budget.batch_size or 'preset'}",
         f"- data: {data}",
         f"- seeds: {seeds} fine-tuning seeds (0..{seeds - 1}, none selected); one pre-training per variant",
         f"- wall time of this invocation: {wall_s:.0f} s (runs found complete cost nothing here); fine-tuning "

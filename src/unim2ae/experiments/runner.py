@@ -227,14 +227,15 @@ class Reproduction:
                                  seed=job.seed, gt_database=self.gt_database, **({"stage1": stage1} if stage1 else {}))
         new += [*(["--batch-size", str(b.batch_size)] if b.batch_size else []),
                 *(f"--{o}" for o in b.finetune_overrides if task.keeps_override(o)), "--train.progress=false"]
-        state = self._train("finetune", run, new, self._length(b.finetune_steps, b.finetune_epochs), b.finetune_steps)
+        steps = b.finetune_steps_for(job.task)
+        state = self._train("finetune", run, new, self._length(steps, b.finetune_epochs), steps)
         eval_dir = run / "eval"
         if state != "complete" and not b.in_process:  # the commands go on to evaluate the run they train
             argv = ["evaluate", *task.evaluate_args(run, self.val, eval_dir, self.eval_config(task))]
             self.commands.append(f"python -m unim2ae {' '.join(argv)}")
             return None
         step = checkpoint_step(run)
-        if step is None or run_state(run, b.finetune_steps) != "complete":
+        if step is None or run_state(run, steps) != "complete":
             return None
         if not eval_is_fresh(run, eval_dir):
             argv = ["evaluate", *task.evaluate_args(run, self.val, eval_dir, self.eval_config(task))]
