@@ -3,6 +3,7 @@ predict, official parameter count, gradients, init, autocast, eval determinism."
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -211,6 +212,27 @@ def test_init_bn_momentum_and_xavier_on_the_decoder():
     assert float(w1.abs().max()) <= math.sqrt(6 / (d + head.cfg.ffn_channel))
     hc = head.heatmap_head[0].weight.detach()  # Kaiming normal, fan_out = d * 9
     assert abs(float(hc.std()) / math.sqrt(2 / (d * 9)) - 1) < 0.1
+
+
+def test_heatmap_init_bias_is_the_focal_prior_only_when_asked():
+    coder = _coder()
+    feats = torch.randn(2, 24, *coder.feature_size)
+    torch.manual_seed(0)
+    official = TransFusionHead(TransFusionHeadConfig.tiny(), 24, coder).eval()
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(TransFusionHeadConfig.tiny(), heatmap_init_bias=-2.19)
+    prior = TransFusionHead(cfg, 24, coder).eval()
+    # the official init leaves PyTorch's uniform bias: the dense heatmap starts near probability 0.5
+    assert float(official.heatmap_head[-1].bias.detach().abs().max()) < 0.2
+    with torch.no_grad():
+        out = prior(feats)
+    assert torch.equal(prior.heatmap_head[-1].bias, torch.full((NUM_CLASSES,), -2.19))
+    assert torch.equal(prior.prediction_heads[0].heads["heatmap"][-1].bias, torch.full((NUM_CLASSES,), -2.19))
+    # only those two biases differ from the official init (the same seed draws every other tensor)
+    differ = [k for k, v in official.state_dict().items() if not torch.equal(v, prior.state_dict()[k])]
+    assert sorted(differ) == ["heatmap_head.3.bias", "prediction_heads.0.heads.heatmap.3.bias"]
+    # so every cell starts at sigmoid(-2.19 + conv(x)): the mean probability falls from ~0.5 to ~0.1
+    assert abs(float(out.dense_heatmap.sigmoid().mean()) - 0.1) < 0.05
 
 
 def test_eval_is_deterministic_and_batch_independent():

@@ -29,6 +29,10 @@ class TransFusionHeadConfig:
         unsuppressed_classes: classes whose heatmap skips the local-max filter (and its border ring).
         head_conv: hidden width of every prediction FFN.
         bn_momentum: momentum of every BatchNorm of the head (the official sets 0.1 on all of them).
+        heatmap_init_bias: the initial bias of the last conv of the dense heatmap and of the query ``heatmap``
+            prediction head (the focal-loss prior: -2.19 gives every cell a probability of 0.1); ``None`` keeps
+            PyTorch's default bias, as the official code does (its ``FFN.init_bias`` -2.19 is configured but never
+            applied, reference §4.8; fidelity D28).
     """
 
     hidden_channel: int = 128
@@ -40,6 +44,7 @@ class TransFusionHeadConfig:
     unsuppressed_classes: tuple[str, ...] = ("pedestrian", "traffic_cone")
     head_conv: int = 64
     bn_momentum: float = 0.1
+    heatmap_init_bias: float | None = None
 
     def __post_init__(self) -> None:
         unknown = [c for c in self.unsuppressed_classes if c not in DETECTION_CLASSES]
@@ -224,6 +229,11 @@ class TransFusionHead(nn.Module):
         for mod in self.modules():
             if isinstance(mod, nn.modules.batchnorm._BatchNorm):
                 mod.momentum = self.cfg.bn_momentum
+        if self.cfg.heatmap_init_bias is not None:
+            with torch.no_grad():
+                self.heatmap_head[-1].bias.fill_(self.cfg.heatmap_init_bias)
+                for ph in self.prediction_heads:
+                    ph.heads["heatmap"][-1].bias.fill_(self.cfg.heatmap_init_bias)
 
     def forward(self, feats: torch.Tensor) -> TransFusionOutput:
         """``feats [B, in_channels, X, Y]`` (the BEV decoder output) -> :class:`TransFusionOutput` (§4.3)."""
