@@ -3,15 +3,16 @@
 - ``smoke``: every table's machinery in minutes on two CPU cores: the ``tiny`` preset, one pre-training and
   one fine-tuning step per run, one seed, 20 % and 100 % labels only, a synthetic world of 3 + 1 keyframes.
 - ``cpu``: the miniature: the ``small`` preset, a synthetic world of separate train and held-out val scenes
-  (world seeds :data:`CPU_WORLD` used nowhere else), 3 seeds, the same 480 fine-tuning steps at every label
-  fraction (20 epochs at 100 %: with 20 epochs at 20 %, 96 steps, nothing learned); the default tables sized for
-  about an hour on two cores (docs/reproduce.md: the measured step times behind the lengths).
+  (world seeds :data:`CPU_WORLD` used nowhere else), 3 seeds, the same fine-tuning steps at every label fraction
+  (with 20 epochs at 20 %, 96 steps, nothing learned): 960 for detection (480 left the runs on a plateau they
+  sometimes never left), 480 for segmentation; docs/reproduce.md has the measurements behind the lengths and the
+  compute of the default tables.
 - ``full``: the paper protocol on nuScenes (``paper`` presets, official splits, torchrun on 8 GPUs); the runner
   writes the commands (``OUT/commands.sh``) and reports the runs that are complete.
 
 ``small`` is ``tiny`` with a deeper SST encoder (2 blocks instead of 1, the same widths so that pre-training
-exports load into the detector), a 50-query head and a fine-tuning rate of 2e-4 -- overrides, not a preset of
-:mod:`unim2ae.config`.
+exports load into the detector), a 50-query head with the focal-loss prior on its heatmap biases and a fine-tuning
+rate of 2e-4 -- overrides, not a preset of :mod:`unim2ae.config`.
 """
 
 from __future__ import annotations
@@ -22,9 +23,10 @@ from unim2ae.experiments.probe import ProbeConfig
 
 SMALL_PRETRAIN_OVERRIDES: tuple[str, ...] = ("model.lidar.encoder_blocks=2",)
 # the detector: 50 queries (a held-out synthetic keyframe holds ~15-20 boxes within +-25.6 m; the tiny head has
-# 20), and a tenth of the tiny schedule's rate (its cyclic peak, 1e-2, kept the training loss flat; docs/reproduce.md)
+# 20), a tenth of the tiny schedule's rate (its cyclic peak, 1e-2, kept the training loss flat) and the focal-loss
+# prior on the heatmap biases (without it a fifth of the runs stayed on a plateau of the heatmap loss; docs/reproduce.md)
 SMALL_FINETUNE_OVERRIDES: tuple[str, ...] = ("model.lidar.encoder_blocks=2", "model.head.num_proposals=50",
-                                             "train.lr=0.0002")
+                                             "train.lr=0.0002", "model.head.heatmap_init_bias=-2.19")
 
 FRACTIONS: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
 
