@@ -53,6 +53,11 @@ def test_fusion_detection_plans_its_stage1_run_first():
     for j in fusion:
         first = stage1_job(j)
         assert first == FinetuneJob("detection", j.variant, j.fraction, j.seed) and order[first] < order[j]
+    # --jobs: the stage-1 runs in the first wave of worker processes, the fusion runs after them
+    from unim2ae.experiments.parallel import waves
+
+    first_wave, second_wave = waves(plan.finetune)
+    assert set(second_wave) == set(fusion) and {stage1_job(j) for j in fusion} <= set(first_wave)
     assert stage1_job(FinetuneJob("detection_fusion", "camera_only", 1.0, 0)).variant == "scratch"
     assert stage1_job(FinetuneJob("segmentation_fusion", "unim2ae", 1.0, 0)) is None
     # a camera-only segmentation table needs only the one pre-training that has a camera encoder

@@ -138,6 +138,28 @@ def test_run_stopped_before_its_first_checkpoint_is_restarted(smoke, tmp_path):
     assert checkpoint_step(run) == 1
 
 
+@pytest.mark.slow
+def test_jobs_run_the_finetunings_in_worker_processes_with_the_same_result(smoke, tmp_path):
+    out = tmp_path / "parallel"
+    shutil.copytree(smoke, out)
+    jobs = [FinetuneJob("detection", "scratch", 1.0, 0), FinetuneJob("detection", "unim2ae", 1.0, 0)]
+    for job in jobs:
+        shutil.rmtree(out / job.rel_dir)
+    outcome = reproduce("smoke", out, data=str(smoke / "data"), only=["detection"], jobs=2, log=lambda _: None)
+    states = dict(outcome.actions)
+    assert states["pretrain/unim2ae"] == "complete" and all(states[j.rel_dir] == "new" for j in jobs)
+    with open(smoke / "results.csv", newline="") as f:
+        before = {r["run"]: r for r in csv.DictReader(f)}
+    rows = {r["run"]: r for r in outcome.rows}
+    assert set(rows) == {j.rel_dir for j in jobs}
+    for job in jobs:  # the same run as the sequential path made: same step, same loss, evaluated
+        r, ref = rows[job.rel_dir], before[job.rel_dir]
+        assert r["finetune_steps"] == 1 and (out / job.rel_dir / "eval" / "metrics_summary.json").is_file()
+        assert r["final_loss"] == pytest.approx(float(ref["final_loss"]), rel=1e-4)
+    with pytest.raises(ValueError, match="--jobs must be >= 1"):
+        reproduce("smoke", out, data=str(smoke / "data"), only=["detection"], jobs=0, log=lambda _: None)
+
+
 def test_report_only_trains_nothing_and_lists_what_is_missing(smoke, tmp_path):
     # a copy of the finished smoke folder with one fine-tuning run and one probe removed
     out = tmp_path / "partial"

@@ -24,7 +24,8 @@ from unim2ae.experiments.probe import ProbeConfig
 SMALL_PRETRAIN_OVERRIDES: tuple[str, ...] = ("model.lidar.encoder_blocks=2",)
 # the detector: 50 queries (a held-out synthetic keyframe holds ~15-20 boxes within +-25.6 m; the tiny head has
 # 20), a tenth of the tiny schedule's rate (its cyclic peak, 1e-2, kept the training loss flat) and the focal-loss
-# prior on the heatmap biases (without it a fifth of the runs stayed on a plateau of the heatmap loss; docs/reproduce.md)
+# prior on the heatmap biases (without it a sixth of the runs stayed on a plateau of the heatmap loss;
+# docs/reproduce.md)
 SMALL_FINETUNE_OVERRIDES: tuple[str, ...] = ("model.lidar.encoder_blocks=2", "model.head.num_proposals=50",
                                              "train.lr=0.0002", "model.head.heatmap_init_bias=-2.19")
 

@@ -26,11 +26,14 @@ class Outcome:
 
 
 def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, only: Sequence[str] = (),
-              seeds: int | None = None, report_only: bool = False, log: Callable[[str], None] = print) -> Outcome:
+              seeds: int | None = None, report_only: bool = False, jobs: int = 1,
+              log: Callable[[str], None] = print) -> Outcome:
     """Run (or, for ``full``, write the commands of) every run the chosen tables need, then report.
 
     ``report_only``: train, pre-train and probe nothing; evaluate the complete runs that need it and report them,
-    listing the incomplete ones (a look at a reproduction still in progress, or one stopped early)."""
+    listing the incomplete ones (a look at a reproduction still in progress, or one stopped early).
+    ``jobs``: fine-tuning runs side by side in that many processes (:mod:`.parallel`), the torch threads of this
+    process shared among them; pre-trainings and probes stay here, one after another."""
     start = time.perf_counter()
     budget = get_budget(budget_name)
     out = Path(out)
@@ -40,6 +43,8 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
     seeds = budget.seeds if seeds is None else int(seeds)
     if seeds < 1:
         raise ValueError(f"--seeds must be >= 1, got {seeds}")
+    if jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {jobs}")
     check_budget_folder(out, budget)
     train, val = sources(budget, out, data, log)
     gt_database = ""
@@ -53,7 +58,10 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
     log(f"reproduce: budget {budget.name}, tables {', '.join(tables)}: {len(plan.pretrain)} pre-trainings, "
         f"{len(plan.finetune)} fine-tunings")
     rep = Reproduction(budget, out, train, val, gt_database=gt_database, log=log, train_missing=not report_only)
-    rows = rep.run(plan)
+    if jobs > 1 and budget.in_process and not report_only and plan.finetune:
+        rows = _run_parallel(rep, plan, jobs, log)
+    else:
+        rows = rep.run(plan)
     probes = []
     if budget.probe is not None and budget.in_process:
         for name in ("scratch", *(v for v in plan.pretrain if variant(v).has_lidar)):
@@ -90,6 +98,22 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
                           probes=probes)
     log(f"reproduce: wrote {out / 'results.csv'} and {report}")
     return Outcome(tuple(rep.actions), tuple(rows), report, tuple(pending))
+
+
+def _run_parallel(rep: Reproduction, plan, jobs: int, log: Callable[[str], None]) -> list[dict]:
+    """The pre-trainings here, the fine-tunings in ``jobs`` processes, then the rows of the complete runs; the
+    actions are those the runs needed (the final collection finds every run complete and adds nothing)."""
+    import torch
+
+    from unim2ae.experiments.parallel import run_finetunes
+
+    for name in plan.pretrain:
+        rep.ensure_pretrain(name)
+    before = list(rep.actions)
+    worker_actions = run_finetunes(rep, plan.finetune, jobs, max(1, torch.get_num_threads() // jobs), log)
+    rows = rep.run(plan)  # every run is complete now: this only collects
+    rep.actions[:] = before + worker_actions
+    return rows
 
 
 __all__ = ["Outcome", "ReproduceError", "reproduce"]
