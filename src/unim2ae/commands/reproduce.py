@@ -16,7 +16,7 @@ def add_arguments(parser) -> None:
     from unim2ae.experiments.tables import TABLES
 
     parser.add_argument("--budget", choices=tuple(BUDGETS), required=True,
-                        help="smoke: the machinery in minutes; cpu: the miniature (about 1.5 h on 2 cores with "
+                        help="smoke: the machinery in minutes; cpu: the miniature (about an hour on 2 cores with "
                         "--jobs 2); full: the paper protocol on nuScenes (writes the torchrun commands)")
     parser.add_argument("--out", required=True, help="output folder (run directories, results.csv, report.md)")
     parser.add_argument("--data", default=None,
