@@ -130,3 +130,17 @@ def test_reproduce_errors_reach_the_cli_error_boundary(tmp_path, capsys):
     bad.mkdir()
     assert main(["reproduce", "--budget", "smoke", "--out", str(tmp_path / "o3"), "--data", str(bad)]) == 2
     assert "train/v1.0-mini" in capsys.readouterr().err
+
+
+def test_a_run_that_fails_in_a_worker_is_a_reproduce_error_naming_it(tmp_path):
+    from unim2ae.experiments.parallel import run_finetunes
+    from unim2ae.experiments.runner import FinetuneJob, Reproduction
+    from unim2ae.experiments.tasks import Source
+
+    world = Source(str(tmp_path), "v1.0-mini")
+    rep = Reproduction(BUDGETS["smoke"], tmp_path, world, world)
+    bad = FinetuneJob("detection", "no_such_variant", 1.0, 0)  # fails inside the worker, before any training
+    with pytest.raises(ReproduceError, match="detection/no_such_variant/f100/seed0: ValueError: unknown pre-training"):
+        run_finetunes(rep, [bad], workers=1, threads=1, log=lambda _: None)
+    with pytest.raises(ValueError, match="must be >= 1"):
+        run_finetunes(rep, [bad], workers=0, threads=1)
