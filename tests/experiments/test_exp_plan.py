@@ -144,3 +144,11 @@ def test_a_run_that_fails_in_a_worker_is_a_reproduce_error_naming_it(tmp_path):
         run_finetunes(rep, [bad], workers=1, threads=1, log=lambda _: None)
     with pytest.raises(ValueError, match="must be >= 1"):
         run_finetunes(rep, [bad], workers=0, threads=1)
+
+
+def test_jobs_is_refused_for_a_budget_that_writes_commands(tmp_path):
+    from unim2ae.experiments.pipeline import reproduce
+
+    with pytest.raises(ValueError, match="--jobs runs in-process budgets"):
+        reproduce("full", tmp_path / "out", data=str(tmp_path), jobs=2, log=lambda _: None)
+    assert not (tmp_path / "out").exists()  # refused before any work

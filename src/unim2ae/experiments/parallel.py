@@ -10,6 +10,7 @@ rows from the completed runs as usual.
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -26,7 +27,6 @@ def _init_worker(threads: int) -> None:
 def _finetune_one(rep: Reproduction, job: FinetuneJob) -> list[tuple[str, str]]:
     """Worker: make ``job`` complete and evaluated; the actions it took."""
     rep.log = lambda msg: print(f"[{job.rel_dir}] {msg}", flush=True)
-    rep.actions, rep.commands, rep.missing = [], [], []
     rep.ensure_finetune(job)
     return rep.actions
 
@@ -47,9 +47,8 @@ def run_finetunes(rep: Reproduction, jobs: Sequence[FinetuneJob], workers: int, 
     if workers < 1 or threads < 1:
         raise ValueError(f"run_finetunes: workers {workers} and threads {threads} must be >= 1")
     actions: list[tuple[str, str]] = []
-    template = Reproduction(rep.budget, rep.out, rep.train, rep.val, gt_database=rep.gt_database,
-                            train_missing=rep.train_missing)
-    template.log = print  # a picklable logger; each worker replaces it with a prefixed one
+    # what a worker gets: a picklable logger (each worker replaces it with a prefixed one) and empty records
+    template = dataclasses.replace(rep, log=print, actions=[], commands=[], missing=[])
     context = multiprocessing.get_context("spawn")  # no fork of a process holding torch threads
     for wave in waves(jobs):
         log(f"reproduce: {len(wave)} fine-tuning runs in {min(workers, len(wave))} processes x {threads} threads")

@@ -45,6 +45,9 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
         raise ValueError(f"--seeds must be >= 1, got {seeds}")
     if jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {jobs}")
+    if jobs > 1 and not budget.in_process:
+        raise ValueError(f"--jobs runs in-process budgets (smoke, cpu); budget {budget.name!r} writes its commands "
+                         "to OUT/commands.sh instead")
     check_budget_folder(out, budget)
     train, val = sources(budget, out, data, log)
     gt_database = ""
