@@ -30,9 +30,9 @@ def test_smoke_plan_shares_runs_between_tables():
     plan = make_plan(BUDGETS["smoke"], ALL_TABLES, seeds=1)
     # unim2ae is also the 75/70 masking row and the 2-z row; cl_bev is also the 1-z row; camera-only transfers nothing
     assert sorted(plan.pretrain) == sorted(set(VARIANTS) - {"scratch", "camera_only"})
-    # LiDAR detection: 10 variants + scratch at 100 %, + 2 at 20 %; fusion detection: scratch, UniM2AE (conv) and
-    # UniM2AE (MMIM); segmentation: scratch and UniM2AE (camera, conv), UniM2AE (MMIM)
-    assert len(plan.finetune) == len(set(plan.finetune)) == 12 + 3 + 5
+    # LiDAR detection: 10 variants + scratch at 100 %, + 2 at 20 %, + the paper-loss UniM2AE at 20 and 100 %; fusion
+    # detection: scratch, UniM2AE (conv) and UniM2AE (MMIM); segmentation: scratch and UniM2AE (camera, conv), MMIM
+    assert len(plan.finetune) == len(set(plan.finetune)) == 12 + 2 + 3 + 5
     assert {j.fraction for j in plan.finetune} == {0.2, 1.0}
     new = [j for j in plan.finetune if j.task != "detection"]
     assert sorted((j.task, j.variant) for j in new) == sorted([
@@ -152,3 +152,15 @@ def test_jobs_is_refused_for_a_budget_that_writes_commands(tmp_path):
     with pytest.raises(ValueError, match="--jobs runs in-process budgets"):
         reproduce("full", tmp_path / "out", data=str(tmp_path), jobs=2, log=lambda _: None)
     assert not (tmp_path / "out").exists()  # refused before any work
+
+
+def test_lidar_loss_table_adds_one_pretraining_and_shares_the_other_runs():
+    cpu = BUDGETS["cpu"]
+    base = make_plan(cpu, ("detection", "data_efficiency"), seeds=3)
+    plan = make_plan(cpu, ("detection", "data_efficiency", "lidar_loss"), seeds=3)
+    assert plan.pretrain == ("unim2ae", "unim2ae_paper_loss")
+    # the scratch and official-loss runs are the data-efficiency table's; only the paper-loss ones are new
+    new = [j for j in plan.finetune if j not in base.finetune]
+    assert {j.variant for j in new} == {"unim2ae_paper_loss"} and len(new) == 2 * 3
+    from unim2ae.experiments.variants import variant
+    assert variant("unim2ae_paper_loss").overrides == ("model.loss_weights.lidar_num_points=0",)

@@ -3,7 +3,8 @@
 Implemented: the LiDAR-only detection tables (task ``detection``: TransFusion-L-SST fine-tuned from each
 variant's LiDAR encoder), fusion detection (tasks ``detection_fusion`` / ``detection_mmim``: BEVFusion-SST with
 the conv or the MMIM fuser) and BEV map segmentation (``segmentation_camera`` / ``segmentation_fusion`` /
-``segmentation_mmim``). The paper's module-ablation, masking-ratio and z-layer tables are fusion (C+L)
+``segmentation_mmim``), and one table that is not the paper's: the LiDAR loss of the pre-training, the paper's
+against the official code's. The paper's module-ablation, masking-ratio and z-layer tables are fusion (C+L)
 detection results; here they are measured with the LiDAR-only detector (only the LiDAR encoder transfers,
 but each row is still its own pre-training), so only their directions compare.
 
@@ -277,8 +278,36 @@ SEGMENTATION = Table(
     ),
 )
 
+# --------------------------------------------------------------------------- LiDAR loss (not a paper table)
+LIDAR_LOSS = Table(
+    name="lidar_loss",
+    title="LiDAR reconstruction loss of the pre-training: the official code's vs the paper's (not a paper table)",
+    task="detection",
+    note="The paper's LiDAR loss is Chamfer + occupancy; the official code adds a smooth-L1 term on each masked "
+         "voxel's point count (fidelity L10). Both pre-trainings are otherwise the UniM2AE row; the LiDAR-only "
+         "detector of the detection table, the fractions of the data-efficiency table. No paper numbers: the "
+         "paper reports one loss.",
+    layout=("Data amount", "Pre-training loss"),
+    metrics=("mAP", "NDS"),
+    rows=tuple(
+        Row(f"{_pct(f)} {loss}", v, fraction=f, marks=(_pct(f), loss))
+        for f in (0.2, 1.0) for loss, v in (("none (scratch)", "scratch"),
+                                            ("official: occupancy + point count + Chamfer", "unim2ae"),
+                                            ("paper: occupancy + Chamfer", "unim2ae_paper_loss"))
+    ),
+    claims=tuple(
+        c for f in (0.2, 1.0) for c in (
+            Claim(f"paper-loss pre-training > scratch at {_pct(f)} labels (mAP)", "unim2ae_paper_loss", "scratch",
+                  "mAP", f),
+            Claim(f"paper-loss pre-training > scratch at {_pct(f)} labels (NDS)", "unim2ae_paper_loss", "scratch",
+                  "NDS", f),
+            Claim(f"paper loss > official loss at {_pct(f)} labels (mAP)", "unim2ae_paper_loss", "unim2ae", "mAP", f),
+        )
+    ),
+)
+
 TABLES: dict[str, Table] = {t.name: t for t in (DETECTION, DATA_EFFICIENCY, MODULE_ABLATION, MASKING_RATIO, Z_LAYERS,
-                                                DETECTION_FUSION, SEGMENTATION)}
+                                                DETECTION_FUSION, SEGMENTATION, LIDAR_LOSS)}
 
 
 def table(name: str) -> Table:

@@ -39,6 +39,9 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             ("model.fusion.volume_z=1", "model.fusion.camera_grid_scale=[2,2,1]")),
     Variant("cl_volume_no_mmim", "C+L, 3-D volume without MMIM", ("model.fusion.mmim=false",)),
     Variant("unim2ae", "UniM2AE (C+L, 3-D volume, MMIM; masks 75/70, 2 z layers)"),
+    # the paper's LiDAR loss (Chamfer + occupancy); the official code adds a point-count term (fidelity L10)
+    Variant("unim2ae_paper_loss", "UniM2AE with the paper's LiDAR loss (no point-count term)",
+            ("model.loss_weights.lidar_num_points=0",)),
     Variant("mask_60_60", "UniM2AE, masks C 60 % / L 60 %", _mask(0.6, 0.6)),
     Variant("mask_70_70", "UniM2AE, masks C 70 % / L 70 %", _mask(0.7, 0.7)),
     Variant("mask_80_80", "UniM2AE, masks C 80 % / L 80 %", _mask(0.8, 0.8)),
