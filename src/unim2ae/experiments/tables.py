@@ -3,10 +3,11 @@
 Implemented: the LiDAR-only detection tables (task ``detection``: TransFusion-L-SST fine-tuned from each
 variant's LiDAR encoder), fusion detection (tasks ``detection_fusion`` / ``detection_mmim``: BEVFusion-SST with
 the conv or the MMIM fuser) and BEV map segmentation (``segmentation_camera`` / ``segmentation_fusion`` /
-``segmentation_mmim``), and one table that is not the paper's: the LiDAR loss of the pre-training, the paper's
-against the official code's. The paper's module-ablation, masking-ratio and z-layer tables are fusion (C+L)
-detection results; here they are measured with the LiDAR-only detector (only the LiDAR encoder transfers,
-but each row is still its own pre-training), so only their directions compare.
+``segmentation_mmim``), and two tables that are not the paper's: the LiDAR loss of the pre-training, the
+paper's against the official code's, judged by detection and by segmentation. The paper's module-ablation,
+masking-ratio and z-layer tables are fusion (C+L) detection results; here they are measured with the LiDAR-only
+detector (only the LiDAR encoder transfers, but each row is still its own pre-training), so only their
+directions compare.
 
 A row's ``task`` (default: its table's) lets one table hold the paper's rows of several models (the MMIM row of
 the fusion tables is another detector than the conv rows); a claim names the task of each side the same way.
@@ -306,8 +307,27 @@ LIDAR_LOSS = Table(
     ),
 )
 
+LIDAR_LOSS_SEGMENTATION = Table(
+    name="lidar_loss_segmentation",
+    title="LiDAR reconstruction loss of the pre-training, BEV map segmentation (not a paper table)",
+    task="segmentation_fusion",
+    note="The pre-trainings of the LiDAR-loss table, fine-tuned for BEV map segmentation with BEVFusion-SST (conv "
+         "fuser; the C+L rows of the segmentation table): the pre-trained Swin and LiDAR encoder, 100 % labels.",
+    layout=("Pre-training loss",),
+    metrics=_SEG,
+    rows=(
+        Row("none (scratch)", "scratch", marks=("none (scratch)",)),
+        Row("official", "unim2ae", marks=("official: occupancy + point count + Chamfer",)),
+        Row("paper", "unim2ae_paper_loss", marks=("paper: occupancy + Chamfer",)),
+    ),
+    claims=(
+        Claim("paper-loss pre-training > scratch, BEVFusion-SST (mIoU)", "unim2ae_paper_loss", "scratch", "mIoU"),
+        Claim("paper loss > official loss, BEVFusion-SST (mIoU)", "unim2ae_paper_loss", "unim2ae", "mIoU"),
+    ),
+)
+
 TABLES: dict[str, Table] = {t.name: t for t in (DETECTION, DATA_EFFICIENCY, MODULE_ABLATION, MASKING_RATIO, Z_LAYERS,
-                                                DETECTION_FUSION, SEGMENTATION, LIDAR_LOSS)}
+                                                DETECTION_FUSION, SEGMENTATION, LIDAR_LOSS, LIDAR_LOSS_SEGMENTATION)}
 
 
 def table(name: str) -> Table:
