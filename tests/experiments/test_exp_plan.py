@@ -166,3 +166,30 @@ def test_lidar_loss_table_adds_one_pretraining_and_shares_the_other_runs():
     assert {j.variant for j in new} == {"unim2ae_paper_loss"} and len(new) == 2 * 3
     from unim2ae.experiments.variants import variant
     assert variant("unim2ae_paper_loss").overrides == ("model.loss_weights.lidar_num_points=0",)
+
+
+def test_pretrain_seeds_pair_each_finetuning_seed_with_its_own_pretraining():
+    from unim2ae.experiments.runner import FinetuneJob, pretrain_name, stage1_job
+
+    cpu = BUDGETS["cpu"]
+    one = make_plan(cpu, cpu.default_tables, seeds=3)
+    assert one.pretrain_seeds == 1 and {j.pretrain_seed for j in one.finetune} == {0}
+    # one pre-training per variant keeps the run directories of earlier reproductions
+    assert "detection/unim2ae/f020/seed2" in {j.rel_dir for j in one.finetune}
+    three = make_plan(cpu, cpu.default_tables, seeds=3, pretrain_seeds=3)
+    assert three.pretrain_seeds == 3 and three.pretrain == one.pretrain
+    for j in three.finetune:
+        assert j.pretrain_seed == (j.seed if j.variant == "unim2ae" else 0)
+    dirs = {j.rel_dir for j in three.finetune}
+    assert {"detection/unim2ae/f020/seed0", "detection/unim2ae/f020/seed1_pre1", "detection/unim2ae/f020/seed2_pre2",
+            "detection/scratch/f020/seed2"} <= dirs
+    assert pretrain_name("unim2ae", 0) == "unim2ae" and pretrain_name("unim2ae", 2) == "unim2ae_pre2"
+    # a fusion run starts from the LiDAR detector of its own pre-training
+    fusion = make_plan(BUDGETS["smoke"], ("detection_fusion",), seeds=2, pretrain_seeds=2)
+    job = FinetuneJob("detection_fusion", "unim2ae", 1.0, 1, 1)
+    assert job in fusion.finetune and stage1_job(job) == FinetuneJob("detection", "unim2ae", 1.0, 1, 1)
+    assert stage1_job(FinetuneJob("detection_fusion", "camera_only", 1.0, 1, 1)).pretrain_seed == 0  # scratch
+    # more pre-trainings than seeds: only those a seed uses
+    assert make_plan(cpu, ("detection",), seeds=2, pretrain_seeds=5).pretrain_seeds == 2
+    with pytest.raises(ValueError, match="--pretrain-seeds must be >= 1"):
+        make_plan(cpu, ("detection",), seeds=2, pretrain_seeds=0)

@@ -178,3 +178,32 @@ def test_report_only_trains_nothing_and_lists_what_is_missing(smoke, tmp_path):
     assert "Not complete yet" in text and f"# not complete: {job.rel_dir} (new)" in text
     assert "# not complete: probe/scratch.json (frozen probe)" in text
     assert "unim2ae reproduce --budget smoke --out" in text
+
+
+def test_pretrain_seeds_add_pretrainings_and_runs_beside_the_existing_ones(smoke, tmp_path):
+    import json
+
+    from safetensors.torch import load_file
+
+    out = tmp_path / "pseeds"
+    shutil.copytree(smoke, out)
+    outcome = reproduce("smoke", out, data=str(smoke / "data"), only=["detection"], seeds=2, pretrain_seeds=2,
+                        log=lambda _: None)
+    states = dict(outcome.actions)
+    assert states["pretrain/unim2ae"] == "complete" and states["pretrain/unim2ae_pre1"] == "new"
+    assert states["detection/unim2ae/f100/seed0"] == "complete"  # seed 0 keeps the first pre-training's run
+    assert states["detection/unim2ae/f100/seed1_pre1"] == "new" and states["detection/scratch/f100/seed1"] == "new"
+    cfg = (out / "pretrain/unim2ae_pre1/config.yaml").read_text()
+    assert "seed: 1" in cfg and "seed: 1" not in (out / "pretrain/unim2ae/config.yaml").read_text()
+    a = load_file(out / "pretrain/unim2ae/encoders.safetensors")
+    b = load_file(out / "pretrain/unim2ae_pre1/encoders.safetensors")
+    assert any(not (a[k] == b[k]).all() for k in a)  # another initialisation: another encoder
+    init = json.loads((out / "detection/unim2ae/f100/seed1_pre1/init.json").read_text())
+    assert init["encoders"]["source"].endswith("pretrain/unim2ae_pre1/encoders.safetensors")
+    rows = {r["run"]: r for r in outcome.rows}
+    assert rows["detection/unim2ae/f100/seed1_pre1"]["pretrain_seed"] == 1
+    assert rows["detection/unim2ae/f100/seed0"]["pretrain_seed"] == 0
+    assert "detection/unim2ae/f100/seed1" not in rows  # the run from pre-training 0 is not this plan's
+    assert "2 pre-trainings per variant" in (out / "report.md").read_text()
+    with pytest.raises(ValueError, match="--pretrain-seeds must be >= 1"):
+        reproduce("smoke", out, data=str(smoke / "data"), only=["detection"], pretrain_seeds=0, log=lambda _: None)

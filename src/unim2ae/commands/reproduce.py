@@ -1,4 +1,5 @@
-"""``unim2ae reproduce --budget smoke|cpu|full --out DIR [--data D] [--only TABLE ...] [--seeds N] [--jobs N]``.
+"""``unim2ae reproduce --budget smoke|cpu|full --out DIR [--data D] [--only TABLE ...] [--seeds N]
+[--pretrain-seeds N] [--jobs N]``.
 
 The paper's tables as one command (docs/reproduce.md): every pre-training variant and fine-tuning run is an
 ordinary run directory under DIR, skipped when complete and resumed when not; DIR/results.csv and DIR/report.md
@@ -25,6 +26,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--only", nargs="+", choices=tuple(TABLES), default=None, metavar="TABLE",
                         help=f"tables to run (default: the budget's set); known: {', '.join(TABLES)}")
     parser.add_argument("--seeds", type=int, default=None, help="fine-tuning seeds per row (default: the budget's)")
+    parser.add_argument("--pretrain-seeds", type=int, default=1,
+                        help="pre-trainings per variant (train.seed 0..N-1); fine-tuning seed k starts from "
+                        "pre-training k mod N, so the spread over seeds includes the pre-training's (default 1)")
     parser.add_argument("--jobs", type=int, default=1,
                         help="fine-tuning runs side by side in this many processes, the torch threads shared among "
                         "them (smoke/cpu; default 1: one after another)")
@@ -41,7 +45,7 @@ def run(args) -> int:
 
     try:
         outcome = reproduce(args.budget, args.out, data=args.data, only=args.only or (), seeds=args.seeds,
-                            report_only=args.report_only, jobs=args.jobs)
+                            pretrain_seeds=args.pretrain_seeds, report_only=args.report_only, jobs=args.jobs)
     except (ValueError, FileNotFoundError) as e:
         if isinstance(e, ConfigError):
             raise

@@ -26,12 +26,13 @@ class Outcome:
 
 
 def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, only: Sequence[str] = (),
-              seeds: int | None = None, report_only: bool = False, jobs: int = 1,
+              seeds: int | None = None, pretrain_seeds: int = 1, report_only: bool = False, jobs: int = 1,
               log: Callable[[str], None] = print) -> Outcome:
     """Run (or, for ``full``, write the commands of) every run the chosen tables need, then report.
 
     ``report_only``: train, pre-train and probe nothing; evaluate the complete runs that need it and report them,
     listing the incomplete ones (a look at a reproduction still in progress, or one stopped early).
+    ``pretrain_seeds``: pre-trainings per variant (:func:`.runner.make_plan`); the frozen probe reads the first.
     ``jobs``: fine-tuning runs side by side in that many processes (:mod:`.parallel`), the torch threads of this
     process shared among them; pre-trainings and probes stay here, one after another."""
     start = time.perf_counter()
@@ -45,6 +46,8 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
         raise ValueError(f"--seeds must be >= 1, got {seeds}")
     if jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {jobs}")
+    if pretrain_seeds < 1:
+        raise ValueError(f"--pretrain-seeds must be >= 1, got {pretrain_seeds}")
     if jobs > 1 and not budget.in_process:
         raise ValueError(f"--jobs runs in-process budgets (smoke, cpu); budget {budget.name!r} writes its commands "
                          "to OUT/commands.sh instead")
@@ -57,9 +60,9 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
         if not (out / "gt_database").is_dir():
             pending.append(f"python -m unim2ae build-gt-database --data {train.root} --version {train.version} "
                            f"--split {train.split} --out {gt_database}")
-    plan = make_plan(budget, tables, seeds)
-    log(f"reproduce: budget {budget.name}, tables {', '.join(tables)}: {len(plan.pretrain)} pre-trainings, "
-        f"{len(plan.finetune)} fine-tunings")
+    plan = make_plan(budget, tables, seeds, pretrain_seeds)
+    log(f"reproduce: budget {budget.name}, tables {', '.join(tables)}: "
+        f"{len(plan.pretrain) * plan.pretrain_seeds} pre-trainings, {len(plan.finetune)} fine-tunings")
     rep = Reproduction(budget, out, train, val, gt_database=gt_database, log=log, train_missing=not report_only)
     if jobs > 1 and budget.in_process and not report_only and plan.finetune:
         rows = _run_parallel(rep, plan, jobs, log)
@@ -78,7 +81,8 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
     pending += rep.commands
     if rep.missing:
         again = (f"unim2ae reproduce --budget {budget.name} --out {out}" + (f" --only {' '.join(only)}" if only else "")
-                 + (f" --seeds {seeds}" if seeds != budget.seeds else ""))
+                 + (f" --seeds {seeds}" if seeds != budget.seeds else "")
+                 + (f" --pretrain-seeds {pretrain_seeds}" if pretrain_seeds != 1 else ""))
         pending += [f"# not complete: {m}" for m in rep.missing] + [again]
     if pending:
         (out / "commands.sh").write_text("#!/bin/sh\nset -e\n" + "\n".join(pending) + "\n")
@@ -87,8 +91,9 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
     mine = {j.rel_dir for j in plan.finetune}
     curves: dict[str, dict[str, list[dict]]] = {"pretrain": {}}
     for name in plan.pretrain:
-        if (rep.pretrain_dir(name) / "metrics.jsonl").is_file():
-            curves["pretrain"][name] = training_records(rep.pretrain_dir(name))
+        for p in range(plan.pretrain_seeds):
+            if (rep.pretrain_dir(name, p) / "metrics.jsonl").is_file():
+                curves["pretrain"][rep.pretrain_dir(name, p).name] = training_records(rep.pretrain_dir(name, p))
     for t in plan.tables:
         curves[t.name] = {j.rel_dir: training_records(rep.finetune_dir(j)) for j in plan.finetune
                           if any(t.row_task(r) == j.task and r.variant == j.variant
@@ -98,7 +103,7 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
                  if budget.world else f"nuScenes {train.root} ({train.version}): {train.split} -> {val.split}")
     report = write_report(out, budget, plan.tables, [r for r in merged if r["run"] in mine], data=data_text,
                           seeds=seeds, wall_s=time.perf_counter() - start, curves=curves, pending=pending,
-                          probes=probes)
+                          probes=probes, pretrain_seeds=plan.pretrain_seeds)
     log(f"reproduce: wrote {out / 'results.csv'} and {report}")
     return Outcome(tuple(rep.actions), tuple(rows), report, tuple(pending))
 
@@ -110,8 +115,7 @@ def _run_parallel(rep: Reproduction, plan, jobs: int, log: Callable[[str], None]
 
     from unim2ae.experiments.parallel import run_finetunes
 
-    for name in plan.pretrain:
-        rep.ensure_pretrain(name)
+    rep.ensure_pretrains(plan)
     before = list(rep.actions)
     worker_actions = run_finetunes(rep, plan.finetune, jobs, max(1, torch.get_num_threads() // jobs), log)
     rows = rep.run(plan)  # every run is complete now: this only collects

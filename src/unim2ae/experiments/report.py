@@ -14,8 +14,8 @@ from unim2ae.experiments.claims import judge, judge_differences
 from unim2ae.experiments.tables import Claim, Row, Table
 from unim2ae.experiments.variants import variant
 
-ID_COLUMNS = ("run", "task", "variant", "fraction", "seed", "pretrain_steps", "finetune_steps", "finetune_s",
-              "final_loss")
+ID_COLUMNS = ("run", "task", "variant", "fraction", "seed", "pretrain_seed", "pretrain_steps", "finetune_steps",
+              "finetune_s", "final_loss")
 
 
 # ------------------------------------------------------------------------------------------- results.csv
@@ -217,7 +217,7 @@ def plot_curves(runs: dict[str, list[dict]], path: Path, title: str) -> bool:
 # ------------------------------------------------------------------------------------------- report.md
 def write_report(out: Path, budget: Budget, tables: Sequence[Table], rows: Sequence[dict], *, data: str,
                  seeds: int, wall_s: float, curves: dict[str, dict[str, list[dict]]],
-                 pending: Sequence[str] = (), probes: Sequence = ()) -> Path:
+                 pending: Sequence[str] = (), probes: Sequence = (), pretrain_seeds: int = 1) -> Path:
     """``OUT/report.md`` with its PNGs; ``curves``: table or ``pretrain`` -> run -> step records."""
     out = Path(out)
     train_s = sum(float(r.get("finetune_s", 0) or 0) for r in rows)
@@ -236,7 +236,10 @@ def write_report(out: Path, budget: Budget, tables: Sequence[Table], rows: Seque
         + "".join(f" ({task}: {steps} steps)" for task, steps in budget.task_finetune_steps)
         + f"; batch {budget.batch_size or 'preset'}",
         f"- data: {data}",
-        f"- seeds: {seeds} fine-tuning seeds (0..{seeds - 1}, none selected); one pre-training per variant",
+        f"- seeds: {seeds} fine-tuning seeds (0..{seeds - 1}, none selected); "
+        + ("one pre-training per variant (the spread is the fine-tuning's only)" if pretrain_seeds == 1 else
+           f"{pretrain_seeds} pre-trainings per variant (train.seed 0..{pretrain_seeds - 1}; fine-tuning seed k "
+           f"starts from pre-training k mod {pretrain_seeds}, so the spread includes the pre-training's)"),
         f"- wall time of this invocation: {wall_s:.0f} s (runs found complete cost nothing here); fine-tuning "
         f"compute in results.csv: {train_s:.0f} s",
         "- numbers: percent (mAP, NDS, AP, TP errors, IoU x 100) on the held-out scenes, mean \u00b1 std over seeds; "

@@ -5,7 +5,9 @@ Layout under ``OUT``::
     budget.json                        the budget of this folder (another budget is refused)
     data/train, data/val               the synthetic world (smoke / cpu, when --data is not given)
     pretrain/<variant>/                a pre-training run directory (+ encoders.safetensors, its export)
+    pretrain/<variant>_pre<p>/         the same variant pre-trained with ``train.seed=p`` (``--pretrain-seeds``)
     <task>/<variant>/f<pct>/seed<k>/   a fine-tuning run directory (+ eval/: the devkit's metrics)
+    <task>/<variant>/f<pct>/seed<k>_pre<p>/   one that starts from pre-training ``p`` (``p`` > 0)
     results.csv, report.md, *.png      see :mod:`.report`
 
 Every run is an ordinary run directory of ``unim2ae pretrain`` / ``finetune``, driven in this process through
@@ -38,16 +40,24 @@ class ReproduceError(RuntimeError):
 
 @dataclass(frozen=True)
 class FinetuneJob:
-    """One fine-tuning run: ``variant``'s encoder fine-tuned for ``task`` on ``fraction`` of the labels."""
+    """One fine-tuning run: ``variant``'s encoder fine-tuned for ``task`` on ``fraction`` of the labels, from the
+    variant's pre-training ``pretrain_seed`` (0 for ``scratch``)."""
 
     task: str
     variant: str
     fraction: float
     seed: int
+    pretrain_seed: int = 0
 
     @property
     def rel_dir(self) -> str:
-        return f"{self.task}/{self.variant}/f{round(self.fraction * 100):03d}/seed{self.seed}"
+        pre = f"_pre{self.pretrain_seed}" if self.pretrain_seed else ""
+        return f"{self.task}/{self.variant}/f{round(self.fraction * 100):03d}/seed{self.seed}{pre}"
+
+
+def pretrain_name(name: str, pretrain_seed: int = 0) -> str:
+    """The run-directory name of ``name``'s pre-training ``pretrain_seed`` (seed 0: the variant's own name)."""
+    return f"{name}_pre{pretrain_seed}" if pretrain_seed else name
 
 
 @dataclass(frozen=True)
@@ -57,6 +67,7 @@ class Plan:
     tables: tuple[Table, ...]
     pretrain: tuple[str, ...]
     finetune: tuple[FinetuneJob, ...]
+    pretrain_seeds: int = 1  # pre-trainings per variant: fine-tuning seed k starts from pre-training k mod this
 
 
 def stage1_job(job: FinetuneJob) -> FinetuneJob | None:
@@ -64,12 +75,18 @@ def stage1_job(job: FinetuneJob) -> FinetuneJob | None:
     task = TASKS[job.task]
     if not task.stage1_task:
         return None
-    return FinetuneJob(task.stage1_task, task.stage1_variant(variant(job.variant)), job.fraction, job.seed)
+    first = task.stage1_variant(variant(job.variant))
+    return FinetuneJob(task.stage1_task, first, job.fraction, job.seed,
+                       job.pretrain_seed if variant(first).pretrained else 0)
 
 
-def make_plan(budget: Budget, tables: Sequence[str], seeds: int) -> Plan:
+def make_plan(budget: Budget, tables: Sequence[str], seeds: int, pretrain_seeds: int = 1) -> Plan:
     """The runs of ``tables`` at this budget: each runnable row at each budget fraction, seeds ``0..seeds-1``;
-    a job's stage-1 run comes before it."""
+    a job's stage-1 run comes before it. ``pretrain_seeds`` > 1: each pre-trained variant is pre-trained that
+    many times (``train.seed`` 0, 1, ...) and fine-tuning seed ``k`` starts from pre-training ``k % pretrain_seeds``,
+    so the spread over seeds includes the pre-training's own (scratch has none)."""
+    if pretrain_seeds < 1:
+        raise ValueError(f"--pretrain-seeds must be >= 1, got {pretrain_seeds}")
     chosen = tuple(TABLES[t] for t in tables)
     jobs: dict[FinetuneJob, None] = {}
     for t in chosen:
@@ -77,13 +94,14 @@ def make_plan(budget: Budget, tables: Sequence[str], seeds: int) -> Plan:
             if not any(abs(row.fraction - f) < 1e-9 for f in budget.fractions):
                 continue
             for s in range(seeds):
-                job = FinetuneJob(t.row_task(row), row.variant, row.fraction, s)
+                job = FinetuneJob(t.row_task(row), row.variant, row.fraction, s,
+                                  s % pretrain_seeds if variant(row.variant).pretrained else 0)
                 first = stage1_job(job)
                 if first is not None:
                     jobs[first] = None
                 jobs[job] = None
     pre = {j.variant: None for j in jobs if variant(j.variant).pretrained}
-    return Plan(chosen, tuple(pre), tuple(jobs))
+    return Plan(chosen, tuple(pre), tuple(jobs), min(pretrain_seeds, seeds))  # only the pre-trainings a seed uses
 
 
 # ------------------------------------------------------------------------------------------- run state
@@ -173,22 +191,24 @@ class Reproduction:
         return state
 
     # -- pre-training
-    def pretrain_dir(self, name: str) -> Path:
-        return self.out / "pretrain" / name
+    def pretrain_dir(self, name: str, pretrain_seed: int = 0) -> Path:
+        return self.out / "pretrain" / pretrain_name(name, pretrain_seed)
 
-    def export_path(self, name: str) -> Path:
-        return self.pretrain_dir(name) / "encoders.safetensors"
+    def export_path(self, name: str, pretrain_seed: int = 0) -> Path:
+        return self.pretrain_dir(name, pretrain_seed) / "encoders.safetensors"
 
-    def ensure_pretrain(self, name: str) -> Path:
-        """The variant's pre-training run, complete, and its export (re-exported if the run moved on)."""
-        b, v, run = self.budget, variant(name), self.pretrain_dir(name)
+    def ensure_pretrain(self, name: str, pretrain_seed: int = 0) -> Path:
+        """The variant's pre-training run ``pretrain_seed`` (``train.seed``; 0 = the preset's), complete, and its
+        export (re-exported if the run moved on)."""
+        b, v, run = self.budget, variant(name), self.pretrain_dir(name, pretrain_seed)
         new = ["--data", self.train.root, "--version", self.train.version, "--preset", b.base_preset,
                *(["--split", self.train.split] if self.train.split else []),
                *(["--batch-size", str(b.batch_size)] if b.batch_size else []),
-               *(f"--{o}" for o in (*b.pretrain_overrides, *v.overrides)), "--train.progress=false"]
+               *(f"--{o}" for o in (*b.pretrain_overrides, *v.overrides)),
+               *([f"--train.seed={pretrain_seed}"] if pretrain_seed else []), "--train.progress=false"]
         self._train("pretrain", run, new, self._length(b.pretrain_steps), b.pretrain_steps)
         state = self.actions[-1][1]
-        export = self.export_path(name)
+        export = self.export_path(name, pretrain_seed)
         if state != "complete" and not b.in_process:  # the commands go on to export the run they train
             self.commands.append(f"python -m unim2ae export --checkpoint {run} --out {export}")
             return export
@@ -219,7 +239,8 @@ class Reproduction:
     def ensure_finetune(self, job: FinetuneJob) -> dict[str, float] | None:
         """Fine-tune (skip / resume / start) and evaluate ``job``; its metrics, or None if not run here."""
         b, task, v = self.budget, TASKS[job.task], variant(job.variant)
-        init = str(self.export_path(job.variant).resolve()) if v.pretrained and task.loads_export(v) else ""
+        init = (str(self.export_path(job.variant, job.pretrain_seed).resolve())
+                if v.pretrained and task.loads_export(v) else "")
         first = stage1_job(job)
         stage1 = str(self.finetune_dir(first).resolve()) if first is not None else ""
         run = self.finetune_dir(job)
@@ -291,10 +312,15 @@ class Reproduction:
         return results
 
     # -- the whole plan
+    def ensure_pretrains(self, plan: Plan) -> None:
+        """Every pre-training of ``plan``: each variant, pre-training seeds ``0..plan.pretrain_seeds-1``."""
+        for name in plan.pretrain:
+            for p in range(plan.pretrain_seeds):
+                self.ensure_pretrain(name, p)
+
     def run(self, plan: Plan) -> list[dict]:
         """Make every run of ``plan`` complete (in order: pre-trainings, then fine-tunings); the results rows."""
-        for name in plan.pretrain:
-            self.ensure_pretrain(name)
+        self.ensure_pretrains(plan)
         rows = []
         for job in plan.finetune:
             metrics = self.ensure_finetune(job)
@@ -302,10 +328,11 @@ class Reproduction:
                 continue
             run = self.finetune_dir(job)
             recs = training_records(run)
-            pre = self.pretrain_dir(job.variant)
+            pre = self.pretrain_dir(job.variant, job.pretrain_seed)
             rows.append({
                 "run": job.rel_dir, "task": job.task, "variant": job.variant, "fraction": job.fraction,
-                "seed": job.seed, "pretrain_steps": checkpoint_step(pre) if variant(job.variant).pretrained else 0,
+                "seed": job.seed, "pretrain_seed": job.pretrain_seed,
+                "pretrain_steps": checkpoint_step(pre) if variant(job.variant).pretrained else 0,
                 "finetune_steps": checkpoint_step(run), "finetune_s": round(sum(r.get("step_s", 0) for r in recs), 1),
                 "final_loss": recs[-1]["loss"] if recs else float("nan"), **metrics,
             })
