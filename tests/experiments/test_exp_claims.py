@@ -60,3 +60,14 @@ def test_results_csv_merges_by_run(tmp_path):
     assert len(merged) == 4
     back = {r["run"]: r for r in read_results(path)}
     assert back["detection/unim2ae/f020/seed0"]["NDS"] == 20.0 and back["detection/scratch/f020/seed1"]["seed"] == 1
+
+
+def test_results_csv_rows_without_a_pretrain_seed_started_from_the_first_pretraining(tmp_path):
+    path = tmp_path / "results.csv"
+    write_results(path, _rows([(12.0, 9.0)]))  # rows of a file written before the column existed
+    new = {"run": "detection/unim2ae/f020/seed1_pre1", "task": "detection", "variant": "unim2ae", "fraction": 0.2,
+           "seed": 1, "pretrain_seed": 1, "NDS": 5.0}
+    write_results(path, [new])
+    back = {r["run"]: r for r in read_results(path)}
+    assert back["detection/unim2ae/f020/seed0"]["pretrain_seed"] == 0
+    assert back["detection/unim2ae/f020/seed1_pre1"]["pretrain_seed"] == 1

@@ -36,9 +36,11 @@ def read_results(path: Path) -> list[dict]:
 
 
 def write_results(path: Path, rows: Iterable[dict]) -> list[dict]:
-    """Merge ``rows`` into ``results.csv`` (by ``run``; the new row wins) and write it; the merged rows."""
+    """Merge ``rows`` into ``results.csv`` (by ``run``; the new row wins) and write it; the merged rows. A row of a
+    file written before ``pretrain_seed`` existed started from the variant's first pre-training (0)."""
     merged = {r["run"]: r for r in read_results(path)}
     merged.update({r["run"]: r for r in rows})
+    merged = {k: {**r, "pretrain_seed": 0} if r.get("pretrain_seed", "") == "" else r for k, r in merged.items()}
     out = [merged[k] for k in sorted(merged)]
     metrics = sorted({k for r in out for k in r} - set(ID_COLUMNS), key=lambda k: (k.startswith("AP_"), k))
     with open(path, "w", newline="") as f:
