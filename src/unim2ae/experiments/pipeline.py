@@ -91,9 +91,9 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
     mine = {j.rel_dir for j in plan.finetune}
     curves: dict[str, dict[str, list[dict]]] = {"pretrain": {}}
     for name in plan.pretrain:
-        for p in range(plan.pretrain_seeds):
-            if (rep.pretrain_dir(name, p) / "metrics.jsonl").is_file():
-                curves["pretrain"][rep.pretrain_dir(name, p).name] = training_records(rep.pretrain_dir(name, p))
+        for run in (rep.pretrain_dir(name, p) for p in range(plan.pretrain_seeds)):
+            if (run / "metrics.jsonl").is_file():
+                curves["pretrain"][run.name] = training_records(run)
     for t in plan.tables:
         curves[t.name] = {j.rel_dir: training_records(rep.finetune_dir(j)) for j in plan.finetune
                           if any(t.row_task(r) == j.task and r.variant == j.variant

@@ -280,6 +280,8 @@ SEGMENTATION = Table(
 )
 
 # --------------------------------------------------------------------------- LiDAR loss (not a paper table)
+_LOSS_ROWS = (("none (scratch)", "scratch"), ("official: occupancy + point count + Chamfer", "unim2ae"),
+              ("paper: occupancy + Chamfer", "unim2ae_paper_loss"))  # (layout cell, variant)
 LIDAR_LOSS = Table(
     name="lidar_loss",
     title="LiDAR reconstruction loss of the pre-training: the official code's vs the paper's (not a paper table)",
@@ -291,10 +293,7 @@ LIDAR_LOSS = Table(
     layout=("Data amount", "Pre-training loss"),
     metrics=("mAP", "NDS"),
     rows=tuple(
-        Row(f"{_pct(f)} {loss}", v, fraction=f, marks=(_pct(f), loss))
-        for f in (0.2, 1.0) for loss, v in (("none (scratch)", "scratch"),
-                                            ("official: occupancy + point count + Chamfer", "unim2ae"),
-                                            ("paper: occupancy + Chamfer", "unim2ae_paper_loss"))
+        Row(f"{_pct(f)} {loss}", v, fraction=f, marks=(_pct(f), loss)) for f in (0.2, 1.0) for loss, v in _LOSS_ROWS
     ),
     claims=tuple(
         c for f in (0.2, 1.0) for c in (
@@ -315,11 +314,7 @@ LIDAR_LOSS_SEGMENTATION = Table(
          "fuser; the C+L rows of the segmentation table): the pre-trained Swin and LiDAR encoder, 100 % labels.",
     layout=("Pre-training loss",),
     metrics=_SEG,
-    rows=(
-        Row("none (scratch)", "scratch", marks=("none (scratch)",)),
-        Row("official", "unim2ae", marks=("official: occupancy + point count + Chamfer",)),
-        Row("paper", "unim2ae_paper_loss", marks=("paper: occupancy + Chamfer",)),
-    ),
+    rows=tuple(Row(loss, v, marks=(loss,)) for loss, v in _LOSS_ROWS),
     claims=(
         Claim("paper-loss pre-training > scratch, BEVFusion-SST (mIoU)", "unim2ae_paper_loss", "scratch", "mIoU"),
         Claim("paper loss > official loss, BEVFusion-SST (mIoU)", "unim2ae_paper_loss", "unim2ae", "mIoU"),
