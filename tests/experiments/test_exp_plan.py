@@ -87,6 +87,23 @@ def test_task_finetune_steps_override_only_their_task():
         dataclasses.replace(cpu, task_finetune_steps=(("detection", 0),))
 
 
+def test_with_pretraining_changes_only_the_pretraining_and_refuses_bad_values():
+    from unim2ae.experiments.budgets import with_pretraining
+
+    cpu = BUDGETS["cpu"]
+    assert with_pretraining(cpu) == cpu
+    longer = with_pretraining(cpu, steps=1200, scenes=24)
+    assert longer.pretrain_steps == 1200 and longer.world.pretrain_scenes == 24
+    assert dataclasses.replace(longer, pretrain_steps=cpu.pretrain_steps, world=cpu.world) == cpu
+    assert with_pretraining(cpu, scenes=cpu.world.train_scenes) == cpu  # the train scenes alone: unchanged
+    with pytest.raises(ValueError, match="--pretrain-steps must be >= 1"):
+        with_pretraining(cpu, steps=0)
+    with pytest.raises(ValueError, match="must be >= the 6 train scenes"):
+        with_pretraining(cpu, scenes=5)
+    with pytest.raises(ValueError, match="needs a synthetic world"):
+        with_pretraining(BUDGETS["full"], scenes=100)
+
+
 def test_budget_folder_refuses_another_budget(tmp_path):
     check_budget_folder(tmp_path, BUDGETS["smoke"])
     check_budget_folder(tmp_path, BUDGETS["smoke"])  # the same budget again is fine
@@ -128,6 +145,9 @@ def test_reproduce_errors_reach_the_cli_error_boundary(tmp_path, capsys):
     assert "budget.json" in err or "another --out" in err
     assert main(["reproduce", "--budget", "smoke", "--out", str(tmp_path / "o2"), "--seeds", "0"]) == 2
     assert "--seeds" in capsys.readouterr().err
+    assert main(["reproduce", "--budget", "smoke", "--out", str(tmp_path / "o2"), "--pretrain-scenes", "0"]) == 2
+    assert "--pretrain-scenes must be >= the 1 train scenes" in capsys.readouterr().err
+    assert not (tmp_path / "o2").exists()  # refused before any work
     bad = tmp_path / "notaworld"
     bad.mkdir()
     assert main(["reproduce", "--budget", "smoke", "--out", str(tmp_path / "o3"), "--data", str(bad)]) == 2

@@ -1,5 +1,5 @@
 """``unim2ae reproduce --budget smoke|cpu|full --out DIR [--data D] [--only TABLE ...] [--seeds N]
-[--pretrain-seeds N] [--jobs N]``.
+[--pretrain-seeds N] [--pretrain-steps N] [--pretrain-scenes N] [--jobs N]``.
 
 The paper's tables as one command (docs/reproduce.md): every pre-training variant and fine-tuning run is an
 ordinary run directory under DIR, skipped when complete and resumed when not; DIR/results.csv and DIR/report.md
@@ -29,6 +29,13 @@ def add_arguments(parser) -> None:
     parser.add_argument("--pretrain-seeds", type=int, default=1,
                         help="pre-trainings per variant (train.seed 0..N-1); fine-tuning seed k starts from "
                         "pre-training k mod N, so the spread over seeds includes the pre-training's (default 1)")
+    parser.add_argument("--pretrain-steps", type=int, default=None,
+                        help="pre-training steps of every variant instead of the budget's (a changed budget: OUT "
+                        "must be a folder of its own)")
+    parser.add_argument("--pretrain-scenes", type=int, default=None,
+                        help="smoke/cpu: pre-train on this many synthetic scenes of the train world's seed, the "
+                        "fine-tuning scenes first and unlabelled ones after (written beside train/; a changed "
+                        "budget: OUT must be a folder of its own)")
     parser.add_argument("--jobs", type=int, default=1,
                         help="fine-tuning runs side by side in this many processes, the torch threads shared among "
                         "them (smoke/cpu; default 1: one after another)")
@@ -45,7 +52,8 @@ def run(args) -> int:
 
     try:
         outcome = reproduce(args.budget, args.out, data=args.data, only=args.only or (), seeds=args.seeds,
-                            pretrain_seeds=args.pretrain_seeds, report_only=args.report_only, jobs=args.jobs)
+                            pretrain_seeds=args.pretrain_seeds, pretrain_steps=args.pretrain_steps,
+                            pretrain_scenes=args.pretrain_scenes, report_only=args.report_only, jobs=args.jobs)
     except (ValueError, FileNotFoundError) as e:
         if isinstance(e, ConfigError):
             raise

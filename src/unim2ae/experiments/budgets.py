@@ -17,7 +17,7 @@ rate of 2e-4 -- overrides, not a preset of :mod:`unim2ae.config`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from unim2ae.experiments.probe import ProbeConfig
 
@@ -34,7 +34,12 @@ FRACTIONS: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
 
 @dataclass(frozen=True)
 class World:
-    """A synthetic world: separate train and val dataroots, each from its own seed (``make-demo-data``)."""
+    """A synthetic world: separate train and val dataroots, each from its own seed (``make-demo-data``).
+
+    ``pretrain_scenes`` (``0``: the train scenes): the pre-training reads a larger dataroot of the train seed whose
+    first ``train_scenes`` scenes are the fine-tuning scenes and the rest are unlabelled for the downstream runs
+    (a scene depends on its seed and index only), as the paper pre-trains on far more keyframes than 20 % labels.
+    """
 
     train_scenes: int
     val_scenes: int
@@ -43,6 +48,12 @@ class World:
     val_seed: int
     image_size: tuple[int, int] = (352, 198)
     azimuth_steps: int = 256
+    pretrain_scenes: int = 0
+
+    def __post_init__(self) -> None:
+        if self.pretrain_scenes and self.pretrain_scenes < self.train_scenes:
+            raise ValueError(f"a synthetic world's pre-training scenes ({self.pretrain_scenes}) must include its "
+                             f"{self.train_scenes} train scenes")
 
 
 @dataclass(frozen=True)
@@ -142,3 +153,21 @@ def budget(name: str) -> Budget:
     if name not in BUDGETS:
         raise ValueError(f"unknown budget {name!r}; known: {', '.join(BUDGETS)}")
     return BUDGETS[name]
+
+
+def with_pretraining(b: Budget, steps: int | None = None, scenes: int | None = None) -> Budget:
+    """``b`` with its pre-training changed (``unim2ae reproduce --pretrain-steps / --pretrain-scenes``): ``steps``
+    pre-training steps, and ``scenes`` synthetic scenes to pre-train on (the train scenes and unlabelled ones,
+    :class:`World`). ``None`` keeps the budget's; the folder of such a reproduction records the changed budget."""
+    if steps is not None:
+        if steps < 1:
+            raise ValueError(f"--pretrain-steps must be >= 1, got {steps}")
+        b = replace(b, pretrain_steps=int(steps))
+    if scenes is not None:
+        if b.world is None:
+            raise ValueError(f"--pretrain-scenes needs a synthetic world; budget {b.name!r} reads nuScenes")
+        if scenes < b.world.train_scenes:
+            raise ValueError(f"--pretrain-scenes must be >= the {b.world.train_scenes} train scenes of budget "
+                             f"{b.name!r} (they are its first scenes), got {scenes}")
+        b = replace(b, world=replace(b.world, pretrain_scenes=0 if scenes == b.world.train_scenes else int(scenes)))
+    return b

@@ -8,11 +8,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from unim2ae.experiments.budgets import budget as get_budget
+from unim2ae.experiments.budgets import with_pretraining
 from unim2ae.experiments.report import write_report, write_results
 from unim2ae.experiments.runner import ReproduceError, Reproduction, check_budget_folder, make_plan, training_records
 from unim2ae.experiments.tables import table as get_table
 from unim2ae.experiments.variants import variant
-from unim2ae.experiments.world import sources
+from unim2ae.experiments.world import pretrain_source, sources
 
 
 @dataclass(frozen=True)
@@ -26,17 +27,20 @@ class Outcome:
 
 
 def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, only: Sequence[str] = (),
-              seeds: int | None = None, pretrain_seeds: int = 1, report_only: bool = False, jobs: int = 1,
+              seeds: int | None = None, pretrain_seeds: int = 1, pretrain_steps: int | None = None,
+              pretrain_scenes: int | None = None, report_only: bool = False, jobs: int = 1,
               log: Callable[[str], None] = print) -> Outcome:
     """Run (or, for ``full``, write the commands of) every run the chosen tables need, then report.
 
     ``report_only``: train, pre-train and probe nothing; evaluate the complete runs that need it and report them,
     listing the incomplete ones (a look at a reproduction still in progress, or one stopped early).
     ``pretrain_seeds``: pre-trainings per variant (:func:`.runner.make_plan`); the frozen probe reads the first.
+    ``pretrain_steps`` / ``pretrain_scenes``: the budget's pre-training made longer or given unlabelled synthetic
+    scenes (:func:`.budgets.with_pretraining`); ``OUT`` records the changed budget, so it needs its own folder.
     ``jobs``: fine-tuning runs side by side in that many processes (:mod:`.parallel`), the torch threads of this
     process shared among them; pre-trainings and probes stay here, one after another."""
     start = time.perf_counter()
-    budget = get_budget(budget_name)
+    budget = with_pretraining(get_budget(budget_name), pretrain_steps, pretrain_scenes)
     out = Path(out)
     tables = tuple(only) or budget.default_tables
     for name in tables:
@@ -53,6 +57,7 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
                          "to OUT/commands.sh instead")
     check_budget_folder(out, budget)
     train, val = sources(budget, out, data, log)
+    pretrain_data = pretrain_source(budget, out, data, train, log)
     gt_database = ""
     pending: list[str] = []
     if budget.gt_database:
@@ -63,7 +68,8 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
     plan = make_plan(budget, tables, seeds, pretrain_seeds)
     log(f"reproduce: budget {budget.name}, tables {', '.join(tables)}: "
         f"{len(plan.pretrain) * plan.pretrain_seeds} pre-trainings, {len(plan.finetune)} fine-tunings")
-    rep = Reproduction(budget, out, train, val, gt_database=gt_database, log=log, train_missing=not report_only)
+    rep = Reproduction(budget, out, train, val, gt_database=gt_database, pretrain_data=pretrain_data, log=log,
+                       train_missing=not report_only)
     if jobs > 1 and budget.in_process and not report_only and plan.finetune:
         rows = _run_parallel(rep, plan, jobs, log)
     else:
@@ -82,7 +88,9 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
     if rep.missing:
         again = (f"unim2ae reproduce --budget {budget.name} --out {out}" + (f" --only {' '.join(only)}" if only else "")
                  + (f" --seeds {seeds}" if seeds != budget.seeds else "")
-                 + (f" --pretrain-seeds {pretrain_seeds}" if pretrain_seeds != 1 else ""))
+                 + (f" --pretrain-seeds {pretrain_seeds}" if pretrain_seeds != 1 else "")
+                 + (f" --pretrain-steps {pretrain_steps}" if pretrain_steps is not None else "")
+                 + (f" --pretrain-scenes {pretrain_scenes}" if pretrain_scenes is not None else ""))
         pending += [f"# not complete: {m}" for m in rep.missing] + [again]
     if pending:
         (out / "commands.sh").write_text("#!/bin/sh\nset -e\n" + "\n".join(pending) + "\n")
@@ -101,6 +109,10 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
                           and (rep.finetune_dir(j) / "metrics.jsonl").is_file()}
     data_text = (f"synthetic world: train {train.root}, held-out val {val.root} ({len(val.scenes)} scenes)"
                  if budget.world else f"nuScenes {train.root} ({train.version}): {train.split} -> {val.split}")
+    if pretrain_data is not train:
+        data_text += (f"; pre-training on {pretrain_data.root} ({budget.world.pretrain_scenes} scenes: the "
+                      f"{budget.world.train_scenes} train scenes and "
+                      f"{budget.world.pretrain_scenes - budget.world.train_scenes} unlabelled ones)")
     report = write_report(out, budget, plan.tables, [r for r in merged if r["run"] in mine], data=data_text,
                           seeds=seeds, wall_s=time.perf_counter() - start, curves=curves, pending=pending,
                           probes=probes, pretrain_seeds=plan.pretrain_seeds)

@@ -148,6 +148,7 @@ class Reproduction:
     train: Source
     val: Source
     gt_database: str = ""
+    pretrain_data: Source | None = None  # the pre-trainings' data (None: ``train``; :func:`.world.pretrain_source`)
     log: Callable[[str], None] = print
     train_missing: bool = True  # False (``--report-only``): report what is complete, train nothing
     actions: list[tuple[str, str]] = field(default_factory=list)
@@ -201,8 +202,9 @@ class Reproduction:
         """The variant's pre-training run ``pretrain_seed`` (``train.seed``; 0 = the preset's), complete, and its
         export (re-exported if the run moved on)."""
         b, v, run = self.budget, variant(name), self.pretrain_dir(name, pretrain_seed)
-        new = ["--data", self.train.root, "--version", self.train.version, "--preset", b.base_preset,
-               *(["--split", self.train.split] if self.train.split else []),
+        data = self.pretrain_data or self.train
+        new = ["--data", data.root, "--version", data.version, "--preset", b.base_preset,
+               *(["--split", data.split] if data.split else []),
                *(["--batch-size", str(b.batch_size)] if b.batch_size else []),
                *(f"--{o}" for o in (*b.pretrain_overrides, *v.overrides)),
                *([f"--train.seed={pretrain_seed}"] if pretrain_seed else []), "--train.progress=false"]
@@ -339,12 +341,30 @@ class Reproduction:
         return rows
 
 
+def _with_defaults(recorded: dict, obj) -> dict:
+    """``recorded`` (a dataclass ``obj`` as an older ``budget.json`` holds it) with the fields it lacks set to their
+    defaults: a field added later with a default keeps the meaning the folder was made with."""
+    filled = dict(recorded)
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if f.name not in filled:
+            if f.default is not dataclasses.MISSING:
+                filled[f.name] = json.loads(json.dumps(f.default))
+            elif f.default_factory is not dataclasses.MISSING:
+                filled[f.name] = json.loads(json.dumps(f.default_factory()))
+        elif dataclasses.is_dataclass(value) and isinstance(filled[f.name], dict):
+            filled[f.name] = _with_defaults(filled[f.name], value)
+    return filled
+
+
 def check_budget_folder(out: Path, budget: Budget) -> None:
-    """Record the budget in ``OUT/budget.json``; a folder made by another budget is a :class:`ReproduceError`."""
+    """Record the budget in ``OUT/budget.json``; a folder made by another budget (or the same budget with other
+    settings, e.g. ``--pretrain-steps``) is a :class:`ReproduceError`. Fields the record lacks (added to the budget
+    after the folder was made) compare as their defaults."""
     path = out / "budget.json"
     mine = json.loads(json.dumps(asdict(budget)))
     if path.is_file():
-        theirs = json.loads(path.read_text())
+        theirs = _with_defaults(json.loads(path.read_text()), budget)
         if theirs != mine:
             raise ReproduceError(f"{out} holds a reproduction of budget {theirs.get('name')!r} with other settings; "
                                  "use another --out")

@@ -19,21 +19,44 @@ def scene_names(root: Path, version: str = SYNTHETIC_VERSION) -> tuple[str, ...]
     return tuple(s["name"] for s in json.loads(path.read_text()))
 
 
-def write_world(out: Path, world: World, log=print) -> None:
-    """``out/train`` and ``out/val``: separate synthetic dataroots from their own seeds (kept if present)."""
+def _write_part(root: Path, world: World, part: str, scenes: int, seed: int, log) -> None:
     from unim2ae.data.synthetic import CameraConfig, LidarConfig, SyntheticConfig, write_dataset
 
-    for part, scenes, seed in (("train", world.train_scenes, world.train_seed), ("val", world.val_scenes,
-                                                                                  world.val_seed)):
-        root = out / part
-        if (root / SYNTHETIC_VERSION / "scene.json").is_file():
-            continue
-        log(f"reproduce: writing the synthetic {part} world ({scenes} scenes x {world.samples_per_scene}, "
-            f"seed {seed}) to {root}")
-        cfg = SyntheticConfig(scenes=scenes, samples_per_scene=world.samples_per_scene, seed=seed,
-                              camera=CameraConfig(image_size=tuple(world.image_size)),
-                              lidar=LidarConfig(azimuth_steps=world.azimuth_steps))
-        write_dataset(root, cfg, progress=None, overwrite=False)
+    if (root / SYNTHETIC_VERSION / "scene.json").is_file():
+        return
+    log(f"reproduce: writing the synthetic {part} world ({scenes} scenes x {world.samples_per_scene}, "
+        f"seed {seed}) to {root}")
+    cfg = SyntheticConfig(scenes=scenes, samples_per_scene=world.samples_per_scene, seed=seed,
+                          camera=CameraConfig(image_size=tuple(world.image_size)),
+                          lidar=LidarConfig(azimuth_steps=world.azimuth_steps))
+    write_dataset(root, cfg, progress=None, overwrite=False)
+
+
+def write_world(out: Path, world: World, log=print) -> None:
+    """``out/train`` and ``out/val``: separate synthetic dataroots from their own seeds (kept if present)."""
+    _write_part(out / "train", world, "train", world.train_scenes, world.train_seed, log)
+    _write_part(out / "val", world, "val", world.val_scenes, world.val_seed, log)
+
+
+def scene_tokens(root: Path, version: str = SYNTHETIC_VERSION) -> tuple[str, ...]:
+    """Tokens of every scene of a dataroot, in ``scene.json`` order."""
+    return tuple(s["token"] for s in json.loads((Path(root) / version / "scene.json").read_text()))
+
+
+def pretrain_source(budget: Budget, out: Path, data: str | None, train: Source, log=print) -> Source:
+    """The pre-training data: ``train`` unless the budget's world has more ``pretrain_scenes``; then the dataroot
+    ``<world folder>/pretrain_<N>`` (written if missing) of the train seed, checked to begin with the train scenes."""
+    world = budget.world
+    if world is None or not world.pretrain_scenes:
+        return train
+    root = (Path(data) if data else out / "data") / f"pretrain_{world.pretrain_scenes}"
+    what = f"pre-training ({world.train_scenes} train + {world.pretrain_scenes - world.train_scenes} unlabelled)"
+    _write_part(root, world, what, world.pretrain_scenes, world.train_seed, log)
+    first, mine = scene_tokens(root)[:world.train_scenes], scene_tokens(train.root)
+    if first != mine:
+        raise ValueError(f"{root}: its first {world.train_scenes} scenes are not the train scenes of {train.root} "
+                         "(another world seed or size?); remove it to have it written again")
+    return Source(str(root), SYNTHETIC_VERSION)
 
 
 def sources(budget: Budget, out: Path, data: str | None, log=print) -> tuple[Source, Source]:
