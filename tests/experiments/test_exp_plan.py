@@ -55,11 +55,19 @@ def test_fusion_detection_plans_its_stage1_run_first():
     for j in fusion:
         first = stage1_job(j)
         assert first == FinetuneJob("detection", j.variant, j.fraction, j.seed) and order[first] < order[j]
-    # --jobs: the stage-1 runs in the first wave of worker processes, the fusion runs after them
-    from unim2ae.experiments.parallel import waves
+    # --jobs: a fusion run waits for its stage 1 and for the pre-training of its variant; scratch waits for nothing
+    from unim2ae.experiments.parallel import PretrainJob, dependencies
 
-    first_wave, second_wave = waves(plan.finetune)
-    assert set(second_wave) == set(fusion) and {stage1_job(j) for j in fusion} <= set(first_wave)
+    pre = PretrainJob("unim2ae")
+    graph = dependencies([pre], plan.finetune)
+    assert list(graph)[0] == pre and graph[pre] == frozenset()  # the pre-training is the first to start
+    for j in plan.finetune:
+        expected = {stage1_job(j)} - {None} | ({pre} if j.variant != "scratch" else set())
+        assert graph[j] == expected, j
+    assert graph[FinetuneJob("detection", "scratch", 1.0, 0)] == frozenset()
+    fusion_1 = FinetuneJob("detection_fusion", "unim2ae", 1.0, 1)
+    assert graph[fusion_1] == {pre, FinetuneJob("detection", "unim2ae", 1.0, 1)}
+    assert dependencies([], plan.finetune)[FinetuneJob("detection", "unim2ae", 1.0, 0)] == frozenset()  # complete
     assert stage1_job(FinetuneJob("detection_fusion", "camera_only", 1.0, 0)).variant == "scratch"
     assert stage1_job(FinetuneJob("segmentation_fusion", "unim2ae", 1.0, 0)) is None
     # a camera-only segmentation table needs only the one pre-training that has a camera encoder
@@ -155,17 +163,20 @@ def test_reproduce_errors_reach_the_cli_error_boundary(tmp_path, capsys):
 
 
 def test_a_run_that_fails_in_a_worker_is_a_reproduce_error_naming_it(tmp_path):
-    from unim2ae.experiments.parallel import run_finetunes
+    from unim2ae.experiments.parallel import PretrainJob, run_jobs
     from unim2ae.experiments.runner import FinetuneJob, Reproduction
     from unim2ae.experiments.tasks import Source
 
     world = Source(str(tmp_path), "v1.0-mini")
     rep = Reproduction(BUDGETS["smoke"], tmp_path, world, world)
-    bad = FinetuneJob("detection", "no_such_variant", 1.0, 0)  # fails inside the worker, before any training
-    with pytest.raises(ReproduceError, match="detection/no_such_variant/f100/seed0: ValueError: unknown pre-training"):
-        run_finetunes(rep, [bad], workers=1, threads=1, log=lambda _: None)
+    bad = PretrainJob("no_such_variant")  # fails inside the worker, before any training
+    after = FinetuneJob("detection", "scratch", 1.0, 0)  # ready too, but the one worker takes the pre-training first
+    with pytest.raises(ReproduceError, match=r"pretrain/no_such_variant: ValueError: unknown pre-training variant"
+                       r"(.|\n)*not started: detection/scratch/f100/seed0"):
+        run_jobs(rep, [bad], [after], workers=1, threads=1, log=lambda _: None)
+    assert not (tmp_path / after.rel_dir).exists()
     with pytest.raises(ValueError, match="must be >= 1"):
-        run_finetunes(rep, [bad], workers=0, threads=1)
+        run_jobs(rep, [bad], [], workers=0, threads=1)
 
 
 def test_jobs_is_refused_for_a_budget_that_writes_commands(tmp_path):

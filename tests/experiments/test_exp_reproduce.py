@@ -141,15 +141,16 @@ def test_run_stopped_before_its_first_checkpoint_is_restarted(smoke, tmp_path):
 
 
 @pytest.mark.slow
-def test_jobs_run_the_finetunings_in_worker_processes_with_the_same_result(smoke, tmp_path):
+def test_jobs_run_the_pretraining_and_finetunings_in_worker_processes_with_the_same_result(smoke, tmp_path):
     out = tmp_path / "parallel"
     shutil.copytree(smoke, out)
     jobs = [FinetuneJob("detection", "scratch", 1.0, 0), FinetuneJob("detection", "unim2ae", 1.0, 0)]
-    for job in jobs:
-        shutil.rmtree(out / job.rel_dir)
+    for rel in ("pretrain/unim2ae", *(j.rel_dir for j in jobs)):
+        shutil.rmtree(out / rel)
     outcome = reproduce("smoke", out, data=str(smoke / "data"), only=["detection"], jobs=2, log=lambda _: None)
     states = dict(outcome.actions)
-    assert states["pretrain/unim2ae"] == "complete" and all(states[j.rel_dir] == "new" for j in jobs)
+    assert states["pretrain/unim2ae"] == "new" and all(states[j.rel_dir] == "new" for j in jobs)
+    assert (out / "pretrain/unim2ae/encoders.safetensors").is_file()  # exported in its worker
     with open(smoke / "results.csv", newline="") as f:
         before = {r["run"]: r for r in csv.DictReader(f)}
     rows = {r["run"]: r for r in outcome.rows}

@@ -37,8 +37,8 @@ def add_arguments(parser) -> None:
                         "fine-tuning scenes first and unlabelled ones after (written beside train/; a changed "
                         "budget: OUT must be a folder of its own)")
     parser.add_argument("--jobs", type=int, default=1,
-                        help="fine-tuning runs side by side in this many processes, the torch threads shared among "
-                        "them (smoke/cpu; default 1: one after another)")
+                        help="runs side by side in this many processes, the torch threads shared among them, each "
+                        "started once the runs it needs are complete (smoke/cpu; default 1: one after another)")
     parser.add_argument("--report-only", action="store_true",
                         help="train nothing: evaluate and report the runs that are complete, list the others")
 

@@ -1,9 +1,11 @@
-"""Fine-tuning runs of one reproduction side by side: ``unim2ae reproduce --jobs N``.
+"""The runs of one reproduction side by side: ``unim2ae reproduce --jobs N``.
 
-The fine-tuning runs of a plan are independent once the pre-training exports exist, except a two-stage fusion
-run, which starts from its LiDAR-only stage-1 run. So the pre-trainings stay in the calling process, then the runs
-without a stage 1 go to ``N`` worker processes, then the runs with one. Each worker drives one run at a time with
-the same :meth:`Reproduction.ensure_finetune` as the sequential path (skip / resume / start, then evaluate), on
+A plan's runs form a small graph: a fine-tuning run of a pre-trained variant needs that variant's pre-training
+(its export), and a two-stage fusion run needs its LiDAR-only stage-1 run; nothing else depends on anything. So
+every run, pre-trainings included, goes to ``N`` worker processes as soon as the runs it needs are complete: the
+pre-trainings first (everything pre-trained waits for them), and meanwhile the runs that need none (scratch) keep
+the other workers busy. Each worker drives one run at a time with the same :meth:`Reproduction.ensure_pretrain` /
+:meth:`Reproduction.ensure_finetune` as the sequential path (skip / resume / start, export or evaluate), on
 ``threads`` torch threads, so a run's directory is the same whichever path made it. The caller then collects the
 rows from the completed runs as usual.
 """
@@ -13,9 +15,11 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
 
-from unim2ae.experiments.runner import FinetuneJob, ReproduceError, Reproduction, stage1_job
+from unim2ae.experiments.runner import FinetuneJob, ReproduceError, Reproduction, pretrain_name, stage1_job
+from unim2ae.experiments.variants import variant
 
 
 def _init_worker(threads: int) -> None:
@@ -24,46 +28,83 @@ def _init_worker(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
-def _finetune_one(rep: Reproduction, job: FinetuneJob) -> list[tuple[str, str]]:
-    """Worker: make ``job`` complete and evaluated; the actions it took."""
+@dataclass(frozen=True)
+class PretrainJob:
+    """One pre-training run (and its export): variant ``variant``, ``train.seed`` ``pretrain_seed``."""
+
+    variant: str
+    pretrain_seed: int = 0
+
+    @property
+    def rel_dir(self) -> str:
+        return f"pretrain/{pretrain_name(self.variant, self.pretrain_seed)}"
+
+
+Job = PretrainJob | FinetuneJob
+
+
+def _run_one(rep: Reproduction, job: Job) -> list[tuple[str, str]]:
+    """Worker: make ``job`` complete (exported, or evaluated); the actions it took."""
     rep.log = lambda msg: print(f"[{job.rel_dir}] {msg}", flush=True)
-    rep.ensure_finetune(job)
+    if isinstance(job, PretrainJob):
+        rep.ensure_pretrain(job.variant, job.pretrain_seed)
+    else:
+        rep.ensure_finetune(job)
     return rep.actions
 
 
-def waves(jobs: Sequence[FinetuneJob]) -> list[list[FinetuneJob]]:
-    """``jobs`` in the order they may run: those without a stage-1 run, then those with one (whose stage 1 is in
-    the first wave or already complete)."""
-    first = [j for j in jobs if stage1_job(j) is None]
-    second = [j for j in jobs if stage1_job(j) is not None]
-    return [w for w in (first, second) if w]
+def dependencies(pretrains: Sequence[PretrainJob], finetunes: Sequence[FinetuneJob]) -> dict[Job, frozenset[Job]]:
+    """Every job of the two lists -> the jobs of the lists it needs first: a fine-tuning of a pre-trained variant
+    its pre-training, a two-stage run its stage-1 run (a needed job missing from the lists is taken as complete).
+    In the order jobs should start when ready: the pre-trainings first, then the fine-tunings in plan order."""
+    known: set[Job] = {*pretrains, *finetunes}
+    graph: dict[Job, frozenset[Job]] = {p: frozenset() for p in pretrains}
+    for job in finetunes:
+        needs = {stage1_job(job)}
+        if variant(job.variant).pretrained:
+            needs.add(PretrainJob(job.variant, job.pretrain_seed))
+        graph[job] = frozenset(n for n in needs if n in known)
+    return graph
 
 
-def run_finetunes(rep: Reproduction, jobs: Sequence[FinetuneJob], workers: int, threads: int,
-                  log: Callable[[str], None] = print) -> list[tuple[str, str]]:
-    """Make every job of ``jobs`` complete in ``workers`` processes of ``threads`` torch threads each; the actions
-    taken (run dir, the state found). A failed run is a :class:`ReproduceError` naming it, after the other runs of
-    its wave have finished."""
+def run_jobs(rep: Reproduction, pretrains: Sequence[PretrainJob], finetunes: Sequence[FinetuneJob], workers: int,
+             threads: int, log: Callable[[str], None] = print) -> list[tuple[str, str]]:
+    """Make every job complete in ``workers`` processes of ``threads`` torch threads each, each job started as soon
+    as the jobs it needs (:func:`dependencies`) are complete; the actions taken (run dir, the state found). A failed
+    run is a :class:`ReproduceError` naming it (and the runs left waiting for it), after the runs already going
+    have finished."""
     if workers < 1 or threads < 1:
-        raise ValueError(f"run_finetunes: workers {workers} and threads {threads} must be >= 1")
+        raise ValueError(f"run_jobs: workers {workers} and threads {threads} must be >= 1")
+    graph = dependencies(pretrains, finetunes)
     actions: list[tuple[str, str]] = []
     # what a worker gets: a picklable logger (each worker replaces it with a prefixed one) and empty records
     template = dataclasses.replace(rep, log=print, actions=[], commands=[], missing=[])
     context = multiprocessing.get_context("spawn")  # no fork of a process holding torch threads
-    for wave in waves(jobs):
-        log(f"reproduce: {len(wave)} fine-tuning runs in {min(workers, len(wave))} processes x {threads} threads")
-        failed: list[str] = []
-        with ProcessPoolExecutor(max_workers=min(workers, len(wave)), mp_context=context,
-                                 initializer=_init_worker, initargs=(threads,)) as pool:
-            futures = [(job, pool.submit(_finetune_one, template, job)) for job in wave]
-            for job, future in futures:
+    log(f"reproduce: {len(pretrains)} pre-trainings and {len(finetunes)} fine-tuning runs in "
+        f"{min(workers, len(graph))} processes x {threads} threads")
+    waiting, done, failed = dict(graph), set(), []
+    with ProcessPoolExecutor(max_workers=max(1, min(workers, len(graph))), mp_context=context,
+                             initializer=_init_worker, initargs=(threads,)) as pool:
+        running: dict = {}
+        while waiting or running:
+            if not failed:
+                for job in [j for j, needs in waiting.items() if needs <= done][:workers - len(running)]:
+                    running[pool.submit(_run_one, template, job)] = job
+                    del waiting[job]
+            if not running:
+                break
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in finished:
+                job = running.pop(future)
                 try:
                     actions += future.result()
+                    done.add(job)
                 except Exception as e:  # noqa: BLE001 -- reported with the run's name below
                     failed.append(f"{job.rel_dir}: {type(e).__name__}: {e}")
-        if failed:
-            raise ReproduceError("fine-tuning failed in a worker process:\n  " + "\n  ".join(failed))
+    if failed:
+        left = "".join(f"\n  not started: {j.rel_dir}" for j in waiting)
+        raise ReproduceError("a run failed in a worker process:\n  " + "\n  ".join(failed) + left)
     return actions
 
 
-__all__ = ["run_finetunes", "waves"]
+__all__ = ["PretrainJob", "dependencies", "run_jobs"]

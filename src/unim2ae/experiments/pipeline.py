@@ -37,8 +37,9 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
     ``pretrain_seeds``: pre-trainings per variant (:func:`.runner.make_plan`); the frozen probe reads the first.
     ``pretrain_steps`` / ``pretrain_scenes``: the budget's pre-training made longer or given unlabelled synthetic
     scenes (:func:`.budgets.with_pretraining`); ``OUT`` records the changed budget, so it needs its own folder.
-    ``jobs``: fine-tuning runs side by side in that many processes (:mod:`.parallel`), the torch threads of this
-    process shared among them; pre-trainings and probes stay here, one after another."""
+    ``jobs``: runs side by side in that many processes (:mod:`.parallel`), the torch threads of this process shared
+    among them, each run started once the runs it needs are complete (a fine-tuning its pre-training, a fusion run
+    its stage 1); the probes stay here, after them."""
     start = time.perf_counter()
     budget = with_pretraining(get_budget(budget_name), pretrain_steps, pretrain_scenes)
     out = Path(out)
@@ -121,17 +122,17 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
 
 
 def _run_parallel(rep: Reproduction, plan, jobs: int, log: Callable[[str], None]) -> list[dict]:
-    """The pre-trainings here, the fine-tunings in ``jobs`` processes, then the rows of the complete runs; the
-    actions are those the runs needed (the final collection finds every run complete and adds nothing)."""
+    """Every run of ``plan`` in ``jobs`` processes, pre-trainings included (:mod:`.parallel`), then the rows of the
+    complete runs; the actions are those the runs needed (the final collection finds every run complete and adds
+    nothing)."""
     import torch
 
-    from unim2ae.experiments.parallel import run_finetunes
+    from unim2ae.experiments.parallel import PretrainJob, run_jobs
 
-    rep.ensure_pretrains(plan)
-    before = list(rep.actions)
-    worker_actions = run_finetunes(rep, plan.finetune, jobs, max(1, torch.get_num_threads() // jobs), log)
+    pretrains = [PretrainJob(name, p) for name in plan.pretrain for p in range(plan.pretrain_seeds)]
+    worker_actions = run_jobs(rep, pretrains, plan.finetune, jobs, max(1, torch.get_num_threads() // jobs), log)
     rows = rep.run(plan)  # every run is complete now: this only collects
-    rep.actions[:] = before + worker_actions
+    rep.actions[:] = worker_actions
     return rows
 
 
