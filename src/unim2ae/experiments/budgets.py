@@ -3,7 +3,9 @@
 - ``smoke``: every table's machinery in minutes on two CPU cores: the ``tiny`` preset, one pre-training and
   one fine-tuning step per run, one seed, 20 % and 100 % labels only, a synthetic world of 3 + 1 keyframes.
 - ``cpu``: the miniature: the ``small`` preset, a synthetic world of separate train and held-out val scenes
-  (world seeds :data:`CPU_WORLD` used nowhere else), 3 seeds, the same fine-tuning steps at every label fraction
+  (world seeds :data:`CPU_WORLD` used nowhere else), 3 seeds, 1200 pre-training steps (after 300, pre-training
+  with either LiDAR loss was within noise of scratch once the pre-training was varied; after 1200, with the
+  paper's loss, it was above scratch by the claim rule), the same fine-tuning steps at every label fraction
   (with 20 epochs at 20 %, 96 steps, nothing learned): 960 for detection (480 left the runs on a plateau they
   sometimes never left), 480 for segmentation; docs/reproduce.md has the measurements behind the lengths and the
   compute of the default tables.
@@ -134,7 +136,7 @@ BUDGETS: dict[str, Budget] = {
     ),
     "cpu": Budget(
         name="cpu", preset="small", base_preset="tiny", pretrain_overrides=SMALL_PRETRAIN_OVERRIDES,
-        finetune_overrides=SMALL_FINETUNE_OVERRIDES, pretrain_steps=300, finetune_steps=480,
+        finetune_overrides=SMALL_FINETUNE_OVERRIDES, pretrain_steps=1200, finetune_steps=480,
         task_finetune_steps=(("detection", 960),), batch_size=2, seeds=3,
         fractions=(0.2, 1.0), world=CPU_WORLD, default_tables=("detection", "data_efficiency"),
         eval_class_range=25.0, probe=ProbeConfig(),
