@@ -86,7 +86,7 @@ def _check_against_fp32(fp32_run, amp: str) -> None:
     assert torch.equal(out.camera_mask, ref.camera_mask)
     for part in ("coords_bzyx", "visible", "masked", "fake"):
         assert torch.equal(getattr(out.lidar, part), getattr(ref.lidar, part)), part
-    rel = {k: float((out.terms[k] - ref.terms[k]).detach().abs() / ref.terms[k].abs()) for k in ref.terms}
+    rel = {k: float((out.terms[k] - ref.terms[k]).detach().abs() / ref.terms[k].detach().abs()) for k in ref.terms}
     flat = torch.cat([g.flatten() for g in grads.values()]).double()
     flat_ref = torch.cat([g.flatten() for g in ref_grads.values()]).double()
     cos = float(torch.nn.functional.cosine_similarity(flat, flat_ref, dim=0))
