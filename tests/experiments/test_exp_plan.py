@@ -215,6 +215,9 @@ def test_pretrain_seeds_pair_each_finetuning_seed_with_its_own_pretraining():
     assert {"detection/unim2ae/f020/seed0", "detection/unim2ae/f020/seed1_pre1", "detection/unim2ae/f020/seed2_pre2",
             "detection/scratch/f020/seed2"} <= dirs
     assert pretrain_name("unim2ae", 0) == "unim2ae" and pretrain_name("unim2ae", 2) == "unim2ae_pre2"
+    assert [j.rel_dir for j in three.pretrain_jobs] == ["pretrain/unim2ae", "pretrain/unim2ae_pre1",
+                                                        "pretrain/unim2ae_pre2"]  # every pre-training a seed uses
+    assert [j.rel_dir for j in one.pretrain_jobs] == ["pretrain/unim2ae"]
     # a fusion run starts from the LiDAR detector of its own pre-training
     fusion = make_plan(BUDGETS["smoke"], ("detection_fusion",), seeds=2, pretrain_seeds=2)
     job = FinetuneJob("detection_fusion", "unim2ae", 1.0, 1, 1)

@@ -16,9 +16,8 @@ import dataclasses
 import multiprocessing
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import dataclass
 
-from unim2ae.experiments.runner import FinetuneJob, ReproduceError, Reproduction, pretrain_name, stage1_job
+from unim2ae.experiments.runner import FinetuneJob, PretrainJob, ReproduceError, Reproduction, stage1_job
 from unim2ae.experiments.variants import variant
 
 
@@ -26,18 +25,6 @@ def _init_worker(threads: int) -> None:
     import torch
 
     torch.set_num_threads(threads)
-
-
-@dataclass(frozen=True)
-class PretrainJob:
-    """One pre-training run (and its export): variant ``variant``, ``train.seed`` ``pretrain_seed``."""
-
-    variant: str
-    pretrain_seed: int = 0
-
-    @property
-    def rel_dir(self) -> str:
-        return f"pretrain/{pretrain_name(self.variant, self.pretrain_seed)}"
 
 
 Job = PretrainJob | FinetuneJob

@@ -99,10 +99,9 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
     merged = write_results(out / "results.csv", rows)
     mine = {j.rel_dir for j in plan.finetune}
     curves: dict[str, dict[str, list[dict]]] = {"pretrain": {}}
-    for name in plan.pretrain:
-        for run in (rep.pretrain_dir(name, p) for p in range(plan.pretrain_seeds)):
-            if (run / "metrics.jsonl").is_file():
-                curves["pretrain"][run.name] = training_records(run)
+    for run in (rep.pretrain_dir(j.variant, j.pretrain_seed) for j in plan.pretrain_jobs):
+        if (run / "metrics.jsonl").is_file():
+            curves["pretrain"][run.name] = training_records(run)
     for t in plan.tables:
         curves[t.name] = {j.rel_dir: training_records(rep.finetune_dir(j)) for j in plan.finetune
                           if any(t.row_task(r) == j.task and r.variant == j.variant
@@ -127,10 +126,10 @@ def _run_parallel(rep: Reproduction, plan, jobs: int, log: Callable[[str], None]
     nothing)."""
     import torch
 
-    from unim2ae.experiments.parallel import PretrainJob, run_jobs
+    from unim2ae.experiments.parallel import run_jobs
 
-    pretrains = [PretrainJob(name, p) for name in plan.pretrain for p in range(plan.pretrain_seeds)]
-    worker_actions = run_jobs(rep, pretrains, plan.finetune, jobs, max(1, torch.get_num_threads() // jobs), log)
+    threads = max(1, torch.get_num_threads() // jobs)
+    worker_actions = run_jobs(rep, plan.pretrain_jobs, plan.finetune, jobs, threads, log)
     rows = rep.run(plan)  # every run is complete now: this only collects
     rep.actions[:] = worker_actions
     return rows

@@ -61,6 +61,18 @@ def pretrain_name(name: str, pretrain_seed: int = 0) -> str:
 
 
 @dataclass(frozen=True)
+class PretrainJob:
+    """One pre-training run (and its export): variant ``variant``, ``train.seed`` ``pretrain_seed``."""
+
+    variant: str
+    pretrain_seed: int = 0
+
+    @property
+    def rel_dir(self) -> str:
+        return f"pretrain/{pretrain_name(self.variant, self.pretrain_seed)}"
+
+
+@dataclass(frozen=True)
 class Plan:
     """The runs the chosen tables need, de-duplicated: pre-training variants and fine-tuning jobs."""
 
@@ -68,6 +80,11 @@ class Plan:
     pretrain: tuple[str, ...]
     finetune: tuple[FinetuneJob, ...]
     pretrain_seeds: int = 1  # pre-trainings per variant: fine-tuning seed k starts from pre-training k mod this
+
+    @property
+    def pretrain_jobs(self) -> tuple[PretrainJob, ...]:
+        """Every pre-training: each variant, pre-training seeds ``0..pretrain_seeds-1``."""
+        return tuple(PretrainJob(name, p) for name in self.pretrain for p in range(self.pretrain_seeds))
 
 
 def stage1_job(job: FinetuneJob) -> FinetuneJob | None:
@@ -193,7 +210,7 @@ class Reproduction:
 
     # -- pre-training
     def pretrain_dir(self, name: str, pretrain_seed: int = 0) -> Path:
-        return self.out / "pretrain" / pretrain_name(name, pretrain_seed)
+        return self.out / PretrainJob(name, pretrain_seed).rel_dir
 
     def export_path(self, name: str, pretrain_seed: int = 0) -> Path:
         return self.pretrain_dir(name, pretrain_seed) / "encoders.safetensors"
@@ -315,10 +332,9 @@ class Reproduction:
 
     # -- the whole plan
     def ensure_pretrains(self, plan: Plan) -> None:
-        """Every pre-training of ``plan``: each variant, pre-training seeds ``0..plan.pretrain_seeds-1``."""
-        for name in plan.pretrain:
-            for p in range(plan.pretrain_seeds):
-                self.ensure_pretrain(name, p)
+        """Every pre-training of ``plan`` (:attr:`Plan.pretrain_jobs`)."""
+        for job in plan.pretrain_jobs:
+            self.ensure_pretrain(job.variant, job.pretrain_seed)
 
     def run(self, plan: Plan) -> list[dict]:
         """Make every run of ``plan`` complete (in order: pre-trainings, then fine-tunings); the results rows."""

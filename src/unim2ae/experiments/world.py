@@ -11,12 +11,16 @@ from unim2ae.experiments.tasks import Source
 SYNTHETIC_VERSION = "v1.0-mini"
 
 
-def scene_names(root: Path, version: str = SYNTHETIC_VERSION) -> tuple[str, ...]:
-    """Names of every scene of a dataroot (from ``<version>/scene.json``)."""
+def _scenes(root: Path, version: str) -> list[dict]:
     path = Path(root) / version / "scene.json"
     if not path.is_file():
         raise FileNotFoundError(f"{root}: no {version}/scene.json (not a nuScenes-format dataroot)")
-    return tuple(s["name"] for s in json.loads(path.read_text()))
+    return json.loads(path.read_text())
+
+
+def scene_names(root: Path, version: str = SYNTHETIC_VERSION) -> tuple[str, ...]:
+    """Names of every scene of a dataroot (from ``<version>/scene.json``)."""
+    return tuple(s["name"] for s in _scenes(root, version))
 
 
 def _write_part(root: Path, world: World, part: str, scenes: int, seed: int, log) -> None:
@@ -40,7 +44,7 @@ def write_world(out: Path, world: World, log=print) -> None:
 
 def scene_tokens(root: Path, version: str = SYNTHETIC_VERSION) -> tuple[str, ...]:
     """Tokens of every scene of a dataroot, in ``scene.json`` order."""
-    return tuple(s["token"] for s in json.loads((Path(root) / version / "scene.json").read_text()))
+    return tuple(s["token"] for s in _scenes(root, version))
 
 
 def pretrain_source(budget: Budget, out: Path, data: str | None, train: Source, log=print) -> Source:
