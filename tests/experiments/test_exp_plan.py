@@ -68,6 +68,16 @@ def test_fusion_detection_plans_its_stage1_run_first():
     fusion_1 = FinetuneJob("detection_fusion", "unim2ae", 1.0, 1)
     assert graph[fusion_1] == {pre, FinetuneJob("detection", "unim2ae", 1.0, 1)}
     assert dependencies([], plan.finetune)[FinetuneJob("detection", "unim2ae", 1.0, 0)] == frozenset()  # complete
+    # the probes: the random encoder's waits for nothing, a pre-trained one's for its first pre-training; they
+    # start after the pre-trainings and before the fine-tunings
+    from unim2ae.experiments.parallel import ProbeJob
+
+    probes = plan.probe_jobs(BUDGETS["smoke"], seeds=2)
+    assert probes == (ProbeJob("scratch", 2), ProbeJob("unim2ae", 2))
+    graph = dependencies([pre, PretrainJob("unim2ae", 1)], plan.finetune, probes)
+    assert graph[probes[0]] == frozenset() and graph[probes[1]] == {pre}
+    assert list(graph)[2:4] == list(probes)
+    assert plan.probe_jobs(BUDGETS["full"], seeds=2) == ()  # a budget that writes commands probes nothing
     assert stage1_job(FinetuneJob("detection_fusion", "camera_only", 1.0, 0)).variant == "scratch"
     assert stage1_job(FinetuneJob("segmentation_fusion", "unim2ae", 1.0, 0)) is None
     # a camera-only segmentation table needs only the one pre-training that has a camera encoder

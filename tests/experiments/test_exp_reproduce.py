@@ -12,6 +12,7 @@ import pytest
 from unim2ae.cli import main
 from unim2ae.experiments.budgets import BUDGETS
 from unim2ae.experiments.pipeline import reproduce
+from unim2ae.experiments.probe import read_results
 from unim2ae.experiments.runner import FinetuneJob, Reproduction, checkpoint_step, training_records
 from unim2ae.experiments.tables import TABLES
 from unim2ae.experiments.tasks import TASKS
@@ -151,6 +152,11 @@ def test_jobs_run_the_pretraining_and_finetunings_in_worker_processes_with_the_s
     states = dict(outcome.actions)
     assert states["pretrain/unim2ae"] == "new" and all(states[j.rel_dir] == "new" for j in jobs)
     assert (out / "pretrain/unim2ae/encoders.safetensors").is_file()  # exported in its worker
+    # the probe of the new export was made in a worker too (the random encoder's was current and kept)
+    assert states["probe/unim2ae.json"] == "new" and states["probe/scratch.json"] == "complete"
+    probed = {(r.variant, r.probe, r.seed): r.val_iou for r in read_results(smoke / "probe/unim2ae.json")}
+    assert {(r.variant, r.probe, r.seed): r.val_iou for r in read_results(out / "probe/unim2ae.json")} == \
+        pytest.approx(probed, abs=1e-3)
     with open(smoke / "results.csv", newline="") as f:
         before = {r["run"]: r for r in csv.DictReader(f)}
     rows = {r["run"]: r for r in outcome.rows}

@@ -12,7 +12,6 @@ from unim2ae.experiments.budgets import with_pretraining
 from unim2ae.experiments.report import write_report, write_results
 from unim2ae.experiments.runner import ReproduceError, Reproduction, check_budget_folder, make_plan, training_records
 from unim2ae.experiments.tables import table as get_table
-from unim2ae.experiments.variants import variant
 from unim2ae.experiments.world import pretrain_source, sources
 
 
@@ -39,7 +38,7 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
     scenes (:func:`.budgets.with_pretraining`); ``OUT`` records the changed budget, so it needs its own folder.
     ``jobs``: runs side by side in that many processes (:mod:`.parallel`), the torch threads of this process shared
     among them, each run started once the runs it needs are complete (a fine-tuning its pre-training, a fusion run
-    its stage 1); the probes stay here, after them."""
+    its stage 1, the frozen probe of a pre-trained encoder its pre-training)."""
     start = time.perf_counter()
     budget = with_pretraining(get_budget(budget_name), pretrain_steps, pretrain_scenes)
     out = Path(out)
@@ -71,20 +70,19 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
         f"{len(plan.pretrain) * plan.pretrain_seeds} pre-trainings, {len(plan.finetune)} fine-tunings")
     rep = Reproduction(budget, out, train, val, gt_database=gt_database, pretrain_data=pretrain_data, log=log,
                        train_missing=not report_only)
+    probe_jobs = plan.probe_jobs(budget, seeds)
     if jobs > 1 and budget.in_process and not report_only and plan.finetune:
-        rows = _run_parallel(rep, plan, jobs, log)
+        rows, probes = _run_parallel(rep, plan, probe_jobs, jobs, log)
     else:
-        rows = rep.run(plan)
-    probes = []
-    if budget.probe is not None and budget.in_process:
-        for name in ("scratch", *(v for v in plan.pretrain if variant(v).has_lidar)):
+        rows, probes = rep.run(plan), []
+        for job in probe_jobs:
             if report_only:
-                found = rep.stored_probe(name, seeds)
+                found = rep.stored_probe(job.variant, job.seeds)
                 probes += found
                 if not found:
-                    rep.missing.append(f"{rep.probe_path(name).relative_to(out)} (frozen probe)")
+                    rep.missing.append(f"{job.rel_dir} (frozen probe)")
             else:
-                probes += rep.ensure_probe(name, seeds)
+                probes += rep.ensure_probe(job.variant, job.seeds)
     pending += rep.commands
     if rep.missing:
         again = (f"unim2ae reproduce --budget {budget.name} --out {out}" + (f" --only {' '.join(only)}" if only else "")
@@ -120,19 +118,20 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
     return Outcome(tuple(rep.actions), tuple(rows), report, tuple(pending))
 
 
-def _run_parallel(rep: Reproduction, plan, jobs: int, log: Callable[[str], None]) -> list[dict]:
-    """Every run of ``plan`` in ``jobs`` processes, pre-trainings included (:mod:`.parallel`), then the rows of the
-    complete runs; the actions are those the runs needed (the final collection finds every run complete and adds
-    nothing)."""
+def _run_parallel(rep: Reproduction, plan, probe_jobs, jobs: int, log: Callable[[str], None]):
+    """Every run of ``plan`` in ``jobs`` processes, pre-trainings and ``probe_jobs`` included (:mod:`.parallel`),
+    then the rows of the complete runs and the probe results; the actions are those the runs needed (the final
+    collection finds every run complete and adds nothing)."""
     import torch
 
     from unim2ae.experiments.parallel import run_jobs
 
     threads = max(1, torch.get_num_threads() // jobs)
-    worker_actions = run_jobs(rep, plan.pretrain_jobs, plan.finetune, jobs, threads, log)
-    rows = rep.run(plan)  # every run is complete now: this only collects
+    worker_actions = run_jobs(rep, plan.pretrain_jobs, plan.finetune, jobs, threads, log, probes=probe_jobs)
+    rows = rep.run(plan)  # every run is complete now: these only collect
+    probes = [r for job in probe_jobs for r in rep.ensure_probe(job.variant, job.seeds)]
     rep.actions[:] = worker_actions
-    return rows
+    return rows, probes
 
 
 __all__ = ["Outcome", "ReproduceError", "reproduce"]

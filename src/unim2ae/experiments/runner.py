@@ -73,6 +73,19 @@ class PretrainJob:
 
 
 @dataclass(frozen=True)
+class ProbeJob:
+    """The frozen probe (:mod:`.probe`) of variant ``variant``'s LiDAR encoder, ``seeds`` probe seeds: its first
+    pre-training's export, or a random encoder for ``scratch``."""
+
+    variant: str
+    seeds: int = 1
+
+    @property
+    def rel_dir(self) -> str:
+        return f"probe/{self.variant}.json"
+
+
+@dataclass(frozen=True)
 class Plan:
     """The runs the chosen tables need, de-duplicated: pre-training variants and fine-tuning jobs."""
 
@@ -85,6 +98,14 @@ class Plan:
     def pretrain_jobs(self) -> tuple[PretrainJob, ...]:
         """Every pre-training: each variant, pre-training seeds ``0..pretrain_seeds-1``."""
         return tuple(PretrainJob(name, p) for name in self.pretrain for p in range(self.pretrain_seeds))
+
+    def probe_jobs(self, budget: Budget, seeds: int) -> tuple[ProbeJob, ...]:
+        """The frozen probes of ``budget`` (none without its probe protocol, or when it writes commands): the
+        random encoder and each pre-training with a LiDAR encoder."""
+        if budget.probe is None or not budget.in_process:
+            return ()
+        return tuple(ProbeJob(name, seeds) for name in ("scratch", *(v for v in self.pretrain
+                                                                       if variant(v).has_lidar)))
 
 
 def stage1_job(job: FinetuneJob) -> FinetuneJob | None:
@@ -287,7 +308,7 @@ class Reproduction:
 
     # -- the frozen probe
     def probe_path(self, name: str) -> Path:
-        return self.out / "probe" / f"{name}.json"
+        return self.out / ProbeJob(name).rel_dir
 
     def stored_probe(self, name: str, seeds: int):
         """The stored frozen-probe results of ``name`` when they are current (this protocol, newer than the
