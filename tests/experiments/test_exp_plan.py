@@ -31,15 +31,16 @@ def test_smoke_plan_shares_runs_between_tables():
     # unim2ae is also the 75/70 masking row and the 2-z row; cl_bev is also the 1-z row; camera-only transfers nothing
     assert sorted(plan.pretrain) == sorted(set(VARIANTS) - {"scratch", "camera_only"})
     # LiDAR detection: 10 variants + scratch at 100 %, + 2 at 20 %, + the paper-loss UniM2AE at 20 and 100 %; fusion
-    # detection: scratch, UniM2AE (conv) and UniM2AE (MMIM); segmentation: scratch and UniM2AE (camera, conv), MMIM,
-    # and the paper-loss UniM2AE (conv)
-    assert len(plan.finetune) == len(set(plan.finetune)) == 12 + 2 + 3 + 5 + 1
+    # detection: scratch and UniM2AE with each fuser; segmentation: scratch and UniM2AE (camera, conv, MMIM) and the
+    # paper-loss UniM2AE (conv)
+    assert len(plan.finetune) == len(set(plan.finetune)) == 12 + 2 + 4 + 6 + 1
     assert {j.fraction for j in plan.finetune} == {0.2, 1.0}
     new = [j for j in plan.finetune if j.task != "detection"]
     assert sorted((j.task, j.variant) for j in new) == sorted([
-        ("detection_fusion", "scratch"), ("detection_fusion", "unim2ae"), ("detection_mmim", "unim2ae"),
+        ("detection_fusion", "scratch"), ("detection_fusion", "unim2ae"), ("detection_mmim", "scratch"),
+        ("detection_mmim", "unim2ae"),
         ("segmentation_camera", "scratch"), ("segmentation_camera", "unim2ae"), ("segmentation_fusion", "scratch"),
-        ("segmentation_fusion", "unim2ae"), ("segmentation_mmim", "unim2ae"),
+        ("segmentation_fusion", "unim2ae"), ("segmentation_mmim", "scratch"), ("segmentation_mmim", "unim2ae"),
         ("segmentation_fusion", "unim2ae_paper_loss")])
     assert all(j.fraction == 1.0 and j.seed == 0 for j in new)
 
@@ -51,7 +52,7 @@ def test_fusion_detection_plans_its_stage1_run_first():
     assert plan.pretrain == ("unim2ae",)
     order = {j: k for k, j in enumerate(plan.finetune)}
     fusion = [j for j in plan.finetune if j.task != "detection"]
-    assert len(fusion) == 3 * 2 and len(plan.finetune) == 5 * 2  # + the LiDAR detectors of scratch and UniM2AE
+    assert len(fusion) == 4 * 2 and len(plan.finetune) == 6 * 2  # + the LiDAR detectors of scratch and UniM2AE
     for j in fusion:
         first = stage1_job(j)
         assert first == FinetuneJob("detection", j.variant, j.fraction, j.seed) and order[first] < order[j]

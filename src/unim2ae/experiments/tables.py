@@ -219,7 +219,8 @@ _DET = ("NDS", "mAP", *TP_METRICS)
 _FUSION_NOTE = ("BEVFusion-SST (conv fuser) and, for the \u2020 row, the detector with the MMIM fuser. Both follow the "
                 "two-stage recipe (official convert_stage2): stage 1 is this variant's LiDAR-only detector of the "
                 "detection table (same fraction and seed), stage 2 adds the camera branch: scratch = a random Swin, "
-                "UniM2AE = the pre-trained Swin (and MMIM). 100 % labels.")
+                "UniM2AE = the pre-trained Swin (and MMIM). The MMIM fuser from scratch is not a paper row: the "
+                "control that separates the fuser from its pre-training. 100 % labels.")
 DETECTION_FUSION = Table(
     name="detection_fusion",
     title="3-D detection, camera + LiDAR (paper Table: nuScenes val, C+L rows)",
@@ -232,6 +233,7 @@ DETECTION_FUSION = Table(
             paper=_paper(_DET, (71.5, 68.2, 27.8, 25.3, 30.2, 23.6, 18.9))),
         Row("+UniM2AE", "unim2ae", marks=("BEVFusion-SST+UniM2AE",),
             paper=_paper(_DET, (71.9, 68.4, 27.2, 25.2, 28.8, 23.2, 18.7))),
+        Row("MMIM fuser, scratch", "scratch", marks=("MMIM fuser, scratch (control)",), task="detection_mmim"),
         Row("+UniM2AE\u2020 (MMIM)", "unim2ae", marks=("BEVFusion-SST+UniM2AE\u2020",), task="detection_mmim",
             paper=_paper(_DET, (72.7, 69.7, 26.9, 25.2, 27.3, 23.2, 18.9))),
     ),
@@ -242,6 +244,8 @@ DETECTION_FUSION = Table(
               better_task="detection_mmim"),
         Claim("UniM2AE\u2020 (pre-trained MMIM) > UniM2AE with the conv fuser (NDS)", "unim2ae", "unim2ae", "NDS",
               better_task="detection_mmim"),
+        Claim("UniM2AE\u2020 (pre-trained MMIM) > the MMIM fuser from scratch (NDS)", "unim2ae", "scratch", "NDS",
+              better_task="detection_mmim", worse_task="detection_mmim"),
     ),
 )
 
@@ -255,7 +259,8 @@ SEGMENTATION = Table(
          "pooled over every cell of the held-out keyframes; mIoU their mean. Camera rows: BEVFusion (camera only) "
          "from scratch vs the pre-trained Swin (UniM2AE-C); C+L rows: BEVFusion-SST (conv fuser) from scratch vs "
          "the pre-trained Swin and LiDAR encoder, and the \u2020 row with the MMIM fuser and the pre-trained MMIM. "
-         "100 % labels.",
+         "The MMIM fuser from scratch (random Swin, LiDAR encoder and MMIM) is not a paper row: the control that "
+         "separates the fuser from its pre-training. 100 % labels.",
     layout=("Method", "Modality"),
     metrics=_SEG,
     rows=(
@@ -267,6 +272,7 @@ SEGMENTATION = Table(
             paper=_paper(_SEG, (84.9, 59.2, 66.3, 48.7, 56.0, 52.7, 61.3))),
         Row("+UniM2AE", "unim2ae", marks=("BEVFusion-SST+UniM2AE", "C+L"), task="segmentation_fusion",
             paper=_paper(_SEG, (85.1, 59.7, 66.6, 48.7, 56.0, 52.6, 61.4))),
+        Row("MMIM fuser, scratch", "scratch", marks=("MMIM fuser, scratch (control)", "C+L"), task="segmentation_mmim"),
         Row("+UniM2AE\u2020 (MMIM)", "unim2ae", marks=("BEVFusion-SST+UniM2AE\u2020", "C+L"), task="segmentation_mmim",
             paper=_paper(_SEG, (88.7, 67.4, 72.9, 59.0, 59.0, 59.7, 67.8))),
     ),
@@ -276,6 +282,9 @@ SEGMENTATION = Table(
               better_task="segmentation_fusion", worse_task="segmentation_fusion"),
         Claim("UniM2AE\u2020 (pre-trained MMIM) > BEVFusion-SST scratch (mIoU)", "unim2ae", "scratch", "mIoU",
               better_task="segmentation_mmim", worse_task="segmentation_fusion"),
+
+        Claim("UniM2AE\u2020 (pre-trained MMIM) > the MMIM fuser from scratch (mIoU)", "unim2ae", "scratch", "mIoU",
+              better_task="segmentation_mmim", worse_task="segmentation_mmim"),
     ),
 )
 
