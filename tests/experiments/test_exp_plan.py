@@ -31,9 +31,9 @@ def test_smoke_plan_shares_runs_between_tables():
     # unim2ae is also the 75/70 masking row and the 2-z row; cl_bev is also the 1-z row; camera-only transfers nothing
     assert sorted(plan.pretrain) == sorted(set(VARIANTS) - {"scratch", "camera_only"})
     # LiDAR detection: 10 variants + scratch at 100 %, + 2 at 20 %, + the paper-loss UniM2AE at 20 and 100 %; fusion
-    # detection: scratch and UniM2AE with each fuser; segmentation: scratch and UniM2AE (camera, conv, MMIM) and the
-    # paper-loss UniM2AE (conv)
-    assert len(plan.finetune) == len(set(plan.finetune)) == 12 + 2 + 4 + 6 + 1
+    # detection: scratch and UniM2AE with each fuser; segmentation: scratch, UniM2AE and the paper-loss UniM2AE with
+    # each of the three models
+    assert len(plan.finetune) == len(set(plan.finetune)) == 12 + 2 + 4 + 9
     assert {j.fraction for j in plan.finetune} == {0.2, 1.0}
     new = [j for j in plan.finetune if j.task != "detection"]
     assert sorted((j.task, j.variant) for j in new) == sorted([
@@ -41,7 +41,8 @@ def test_smoke_plan_shares_runs_between_tables():
         ("detection_mmim", "unim2ae"),
         ("segmentation_camera", "scratch"), ("segmentation_camera", "unim2ae"), ("segmentation_fusion", "scratch"),
         ("segmentation_fusion", "unim2ae"), ("segmentation_mmim", "scratch"), ("segmentation_mmim", "unim2ae"),
-        ("segmentation_fusion", "unim2ae_paper_loss")])
+        ("segmentation_fusion", "unim2ae_paper_loss"), ("segmentation_camera", "unim2ae_paper_loss"),
+        ("segmentation_mmim", "unim2ae_paper_loss")])
     assert all(j.fraction == 1.0 and j.seed == 0 for j in new)
 
 

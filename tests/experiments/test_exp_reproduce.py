@@ -44,7 +44,7 @@ def test_smoke_reports_every_table_from_complete_rows(smoke):
         assert (smoke / png).stat().st_size > 5_000 and f"]({png})" in text
     with open(smoke / "results.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 25
+    assert len(rows) == 27
     by_task = {}
     for r in rows:
         by_task.setdefault(r["task"], []).append(r["variant"])
@@ -55,9 +55,9 @@ def test_smoke_reports_every_table_from_complete_rows(smoke):
         assert int(r["pretrain_steps"]) == (0 if r["variant"] == "scratch" else 1)
     assert len(by_task["detection"]) == 14  # 12 + the paper-loss UniM2AE (lidar_loss) at 20 and 100 %
     for task, variants in (("detection_fusion", ["scratch", "unim2ae"]), ("detection_mmim", ["scratch", "unim2ae"]),
-                           ("segmentation_camera", ["scratch", "unim2ae"]),
+                           ("segmentation_camera", ["scratch", "unim2ae", "unim2ae_paper_loss"]),
                            ("segmentation_fusion", ["scratch", "unim2ae", "unim2ae_paper_loss"]),
-                           ("segmentation_mmim", ["scratch", "unim2ae"])):
+                           ("segmentation_mmim", ["scratch", "unim2ae", "unim2ae_paper_loss"])):
         assert sorted(by_task[task]) == variants, task
     # every row of the new tables has a number in each metric cell (none left as a dash)
     for t in (TABLES["detection_fusion"], TABLES["segmentation"], TABLES["lidar_loss"],
@@ -101,7 +101,7 @@ def test_smoke_rerun_skips_every_finished_run(smoke):
     outcome = reproduce("smoke", smoke, log=lambda _: None)
     assert outcome.actions and {state for _, state in outcome.actions} == {"complete"}
     assert _metrics_files(smoke) == before  # no new step anywhere
-    assert len(outcome.rows) == 25 and outcome.commands == ()
+    assert len(outcome.rows) == 27 and outcome.commands == ()
 
 
 @pytest.mark.slow
@@ -180,7 +180,7 @@ def test_report_only_trains_nothing_and_lists_what_is_missing(smoke, tmp_path):
     outcome = reproduce("smoke", out, data=str(smoke / "data"), report_only=True, log=lambda _: None)
     assert _metrics_files(out) == before and not (out / job.rel_dir).exists()  # nothing trained
     assert (job.rel_dir, "new") in outcome.actions
-    assert len(outcome.rows) == 24  # every complete run is still reported
+    assert len(outcome.rows) == 26  # every complete run is still reported
     text = (out / "report.md").read_text()
     assert "Not complete yet" in text and f"# not complete: {job.rel_dir} (new)" in text
     assert "# not complete: probe/scratch.json (frozen probe)" in text

@@ -315,18 +315,29 @@ LIDAR_LOSS = Table(
     ),
 )
 
+_SEG_MODELS = (("BEVFusion-C", "C", "segmentation_camera"), ("BEVFusion-SST", "C+L", "segmentation_fusion"),
+               ("MMIM fuser", "C+L", "segmentation_mmim"))  # (layout cell, modality, task)
 LIDAR_LOSS_SEGMENTATION = Table(
     name="lidar_loss_segmentation",
     title="LiDAR reconstruction loss of the pre-training, BEV map segmentation (not a paper table)",
     task="segmentation_fusion",
-    note="The pre-trainings of the LiDAR-loss table, fine-tuned for BEV map segmentation with BEVFusion-SST (conv "
-         "fuser; the C+L rows of the segmentation table): the pre-trained Swin and LiDAR encoder, 100 % labels.",
-    layout=("Pre-training loss",),
+    note="The pre-trainings of the LiDAR-loss table, fine-tuned for BEV map segmentation with the three models of "
+         "the segmentation table: camera only (the pre-trained Swin: the LiDAR loss reaches it only through the "
+         "joint pre-training), BEVFusion-SST (conv fuser: the Swin and the LiDAR encoder) and the MMIM fuser (the "
+         "Swin, the LiDAR encoder and MMIM); scratch = the same model from random weights. 100 % labels.",
+    layout=("Model", "Modality", "Pre-training loss"),
     metrics=_SEG,
-    rows=tuple(Row(loss, v, marks=(loss,)) for loss, v in _LOSS_ROWS),
+    rows=tuple(Row(f"{model}, {loss}", v, marks=(model, modality, loss), task=task)
+               for model, modality, task in _SEG_MODELS for loss, v in _LOSS_ROWS),
     claims=(
         Claim("paper-loss pre-training > scratch, BEVFusion-SST (mIoU)", "unim2ae_paper_loss", "scratch", "mIoU"),
         Claim("paper loss > official loss, BEVFusion-SST (mIoU)", "unim2ae_paper_loss", "unim2ae", "mIoU"),
+        *(c for model, _, task in _SEG_MODELS if task != "segmentation_fusion" for c in (
+            Claim(f"paper-loss pre-training > scratch, {model} (mIoU)", "unim2ae_paper_loss", "scratch", "mIoU",
+                  better_task=task, worse_task=task),
+            Claim(f"paper loss > official loss, {model} (mIoU)", "unim2ae_paper_loss", "unim2ae", "mIoU",
+                  better_task=task, worse_task=task),
+        )),
     ),
 )
 
