@@ -282,7 +282,6 @@ SEGMENTATION = Table(
               better_task="segmentation_fusion", worse_task="segmentation_fusion"),
         Claim("UniM2AE\u2020 (pre-trained MMIM) > BEVFusion-SST scratch (mIoU)", "unim2ae", "scratch", "mIoU",
               better_task="segmentation_mmim", worse_task="segmentation_fusion"),
-
         Claim("UniM2AE\u2020 (pre-trained MMIM) > the MMIM fuser from scratch (mIoU)", "unim2ae", "scratch", "mIoU",
               better_task="segmentation_mmim", worse_task="segmentation_mmim"),
     ),
