@@ -134,3 +134,18 @@ def test_a_claim_across_two_tasks_pairs_their_rows_by_seed():
     rows += [_row("segmentation_camera", "unim2ae", s, mIoU=80.0) for s in range(3)]
     assert claim_verdict(table, same, rows).diffs == (-10.0, -10.0, -10.0)
     assert claim_verdict(table, same, rows).status == "does not hold"
+
+
+@pytest.mark.parametrize("table_name, task", [("segmentation", "segmentation_mmim"),
+                                              ("detection_fusion", "detection_mmim")])
+def test_the_mmim_control_claim_pairs_the_pretrained_mmim_with_the_mmim_fuser_from_scratch(table_name, task):
+    table = TABLES[table_name]
+    control = next(c for c in table.claims if c.better_task == task and c.worse_task == task)
+    assert (control.better, control.worse) == ("unim2ae", "scratch")
+    assert any(table.row_task(r) == task and r.variant == "scratch" for r in table.runnable_rows)
+    m = control.metric
+    rows = [_row(task, "unim2ae", s, **{m: 20.0 + s}) for s in range(3)]
+    rows += [_row(task, "scratch", s, **{m: 25.0}) for s in range(3)]  # the MMIM fuser from scratch: the baseline
+    rows += [_row(table.task, "scratch", s, **{m: 0.0}) for s in range(3)]  # scratch of the table's own task: not it
+    v = claim_verdict(table, control, rows)
+    assert v.diffs == (-5.0, -4.0, -3.0) and v.status != "holds"
