@@ -80,6 +80,14 @@ def test_fusion_detection_plans_its_stage1_run_first():
     assert graph[probes[0]] == frozenset() and graph[probes[1]] == {pre}
     assert list(graph)[2:4] == list(probes)
     assert plan.probe_jobs(BUDGETS["full"], seeds=2) == ()  # a budget that writes commands probes nothing
+    # a plan with a segmentation run also probes the same encoders for the map layers, in their own files
+    seg = make_plan(BUDGETS["smoke"], ["segmentation"], seeds=1)
+    assert seg.probe_jobs(BUDGETS["smoke"], seeds=1) == (
+        ProbeJob("scratch", 1), ProbeJob("unim2ae", 1), ProbeJob("scratch", 1, "map"), ProbeJob("unim2ae", 1, "map"))
+    assert ProbeJob("unim2ae", 1, "map").rel_dir == "probe/map/unim2ae.json"
+    assert ProbeJob("unim2ae", 1).rel_dir == "probe/unim2ae.json"
+    map_graph = dependencies([pre], seg.finetune, seg.probe_jobs(BUDGETS["smoke"], seeds=1))
+    assert map_graph[ProbeJob("unim2ae", 1, "map")] == {pre} and map_graph[ProbeJob("scratch", 1, "map")] == set()
     assert stage1_job(FinetuneJob("detection_fusion", "camera_only", 1.0, 0)).variant == "scratch"
     assert stage1_job(FinetuneJob("segmentation_fusion", "unim2ae", 1.0, 0)) is None
     # a camera-only segmentation table needs only the one pre-training that has a camera encoder

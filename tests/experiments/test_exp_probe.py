@@ -118,3 +118,57 @@ def test_effective_rank_counts_the_directions_the_features_use():
     feats = torch.zeros(1, 8, 6, 6)
     feats[0, :, :2, 0] = torch.tensor([[1.0, -1.0]] * 8) * torch.arange(1, 9).view(8, 1)
     assert abs(effective_rank(feats) - 1.0) < 1e-6
+
+
+def test_map_probe_rasters_share_the_lidar_bev_cells():
+    from unim2ae.experiments.probe import raster_grid
+
+    g = raster_grid(GRID)
+    assert g.shape == GRID.grid_size[:2] == (32, 32)
+    assert g.x_range == (-8.0, 8.0) and g.y_range == (-8.0, 8.0) and g.resolution == 0.5
+    with pytest.raises(ValueError, match="square BEV cells"):
+        raster_grid(VoxelGrid(point_cloud_range=(-8.0, -8.0, -5.0, 8.0, 8.0, 3.0), voxel_size=(0.5, 0.25, 8.0)))
+
+
+@pytest.mark.parametrize("kind", ["linear", "conv"])
+def test_map_probe_learns_the_classes_the_features_carry_and_only_those(kind):
+    from unim2ae.experiments.probe import class_ious, mean_iou
+
+    g = torch.Generator().manual_seed(3)
+    targets = torch.rand(8, 3, 16, 16, generator=g) > torch.tensor([0.5, 0.8, 0.9]).view(1, 3, 1, 1)
+    noise = torch.randn(8, 2, 16, 16, generator=g)
+    feats = torch.cat([targets[:, :2].float() * 2 - 1, noise], 1)  # classes 0 and 1 are said, class 2 is not
+    cfg = ProbeConfig(steps=200, lr=1e-2, batch=4, hidden=8)
+    probe = train_probe(kind, feats[:5], targets[:5], cfg, seed=0)
+    assert probe(feats[:1]).shape == (1, 3, 16, 16)  # one output per class
+    with torch.no_grad():
+        ious = class_ious(probe(feats[5:]), targets[5:])
+    assert ious[0] > 0.9 and ious[1] > 0.9 and ious[2] < 0.3
+    assert mean_iou(ious) == pytest.approx(sum(ious) / 3)
+    # each class is balanced by its own positive weight: the rare class is still predicted, not left empty
+    with torch.no_grad():
+        assert (torch.sigmoid(probe(feats[5:]))[:, 2] > 0.5).any()
+
+
+def test_map_probe_mean_leaves_out_classes_with_nothing_to_score():
+    from unim2ae.experiments.probe import class_ious, mean_iou
+
+    t = torch.zeros(1, 2, 4, 4, dtype=torch.bool)
+    t[0, 0, :2] = True
+    logits = torch.full((1, 2, 4, 4), -5.0)
+    logits[0, 0, :1] = 5.0
+    ious = class_ious(logits, t)
+    assert ious[0] == pytest.approx(0.5) and math.isnan(ious[1])  # class 1: absent and never predicted
+    assert mean_iou(ious) == pytest.approx(0.5) and math.isnan(mean_iou((math.nan,)))
+
+
+def test_map_probe_results_keep_their_target_and_classes(tmp_path):
+    from unim2ae.experiments.probe import ProbeResult, read_results, write_results
+
+    r = ProbeResult("scratch", "conv", 1, 40.0, 50.0, 3.0, "map", (80.0, math.nan, 0.0, 10.0, 20.0, 30.0))
+    write_results(tmp_path / "m.json", [r], "random init")
+    (back,) = read_results(tmp_path / "m.json")
+    assert back.target == "map" and back.class_iou[0] == 80.0 and math.isnan(back.class_iou[1])
+    assert back.val_iou == 40.0 and isinstance(back.class_iou, tuple)
+    with pytest.raises(ValueError, match="unknown probe target"):
+        ProbeResult("scratch", "conv", 0, 1.0, 1.0, target="lanes")

@@ -93,6 +93,14 @@ def test_smoke_reports_every_table_from_complete_rows(smoke):
         res = read_results(smoke / "probe" / f"{name}.json")
         assert {(r.probe, r.seed) for r in res} == {("linear", 0), ("conv", 0)}
         assert all(0.0 <= r.val_iou <= 100.0 for r in res)
+    # the plan has segmentation runs, so the same encoders are probed for the six map classes too
+    assert {p.stem for p in (smoke / "probe" / "map").glob("*.json")} == probed
+    for name in probed:
+        res = read_results(smoke / "probe" / "map" / f"{name}.json")
+        assert {(r.probe, r.seed, r.target) for r in res} == {("linear", 0, "map"), ("conv", 0, "map")}
+        assert all(len(r.class_iou) == 6 and 0.0 <= r.val_iou <= 100.0 for r in res)
+    assert "### Frozen probe: BEV map layers" in text and "| drivable_area |" in text
+    assert "> random encoder (conv probe, held-out mIoU): not enough seeds" in text
 
 
 @pytest.mark.slow

@@ -38,7 +38,7 @@ def _run_one(rep: Reproduction, job: Job) -> list[tuple[str, str]]:
     if isinstance(job, PretrainJob):
         rep.ensure_pretrain(job.variant, job.pretrain_seed)
     elif isinstance(job, ProbeJob):
-        rep.ensure_probe(job.variant, job.seeds)
+        rep.ensure_probe(job.variant, job.seeds, job.target)
     else:
         rep.ensure_finetune(job)
     return rep.actions

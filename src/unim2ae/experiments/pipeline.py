@@ -77,12 +77,12 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
         rows, probes = rep.run(plan), []
         for job in probe_jobs:
             if report_only:
-                found = rep.stored_probe(job.variant, job.seeds)
+                found = rep.stored_probe(job.variant, job.seeds, job.target)
                 probes += found
                 if not found:
                     rep.missing.append(f"{job.rel_dir} (frozen probe)")
             else:
-                probes += rep.ensure_probe(job.variant, job.seeds)
+                probes += rep.ensure_probe(job.variant, job.seeds, job.target)
     pending += rep.commands
     if rep.missing:
         again = (f"unim2ae reproduce --budget {budget.name} --out {out}" + (f" --only {' '.join(only)}" if only else "")
@@ -129,7 +129,7 @@ def _run_parallel(rep: Reproduction, plan, probe_jobs, jobs: int, log: Callable[
     threads = max(1, torch.get_num_threads() // jobs)
     worker_actions = run_jobs(rep, plan.pretrain_jobs, plan.finetune, jobs, threads, log, probes=probe_jobs)
     rows = rep.run(plan)  # every run is complete now: these only collect
-    probes = [r for job in probe_jobs for r in rep.ensure_probe(job.variant, job.seeds)]
+    probes = [r for job in probe_jobs for r in rep.ensure_probe(job.variant, job.seeds, job.target)]
     rep.actions[:] = worker_actions
     return rows, probes
 

@@ -12,6 +12,13 @@ the training set), the same for every encoder; nothing is tuned per variant.
 
 Beside the IoU, :func:`effective_rank` of the raw held-out features says how many directions the encoder's BEV
 features really use (a pre-training that collapses them to a few directions shows here before any probe).
+
+Two targets (:data:`TARGETS`): ``objects``, the occupancy above, and ``map``, the six BEV map-segmentation classes
+(``SEG_CLASSES``: the rasters a segmentation run learns, from the dataroot's map expansion) rasterised on the same
+LiDAR BEV grid (:func:`raster_grid`), predicted by a 6-output probe (one class-balanced BCE per class) and scored by
+the mean over classes of the pooled held-out IoU at probability 0.5 (``val_iou``; per class in ``class_iou``). The
+map probe asks what the object probe asks, for the layers the segmentation tables need: how much of the map the
+frozen LiDAR features carry before any fine-tuning.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ from torch import nn
 from unim2ae.geometry.voxel_grid import VoxelGrid
 
 PROBES = ("linear", "conv")
+TARGETS = ("objects", "map")
 # bumped whenever the protocol changes, so that stored results of another protocol are recomputed
 # (1: raw features; 2: features standardised per channel with the training statistics; 3: 2 + the features'
 # effective rank)
@@ -69,29 +77,55 @@ def box_occupancy(boxes: torch.Tensor, grid: VoxelGrid) -> torch.Tensor:
     return torch.from_numpy(inside).view(X, Y).to(boxes.device)
 
 
-def make_probe(kind: str, channels: int, hidden: int) -> nn.Module:
+def raster_grid(grid: VoxelGrid):
+    """The :class:`~unim2ae.data.segmentation.rasters.MapGrid` whose cells are the BEV cells of ``grid`` (its x and
+    y ranges and cell size; ``grid``'s cells must be square), so that map rasters and the encoder's BEV map share
+    the ``[X, Y]`` axes. The devkit draws a raster half a cell off the nominal centres (the rasters' module), as
+    every segmentation target does."""
+    from unim2ae.data.segmentation.rasters import MapGrid
+
+    (x0, y0, _), (x1, y1, _) = grid.min_xyz, grid.max_xyz
+    vx, vy = float(grid.voxel_size[0]), float(grid.voxel_size[1])
+    if abs(vx - vy) > 1e-9:
+        raise ValueError(f"the map probe needs square BEV cells, the LiDAR grid has {vx} x {vy} m")
+    return MapGrid((float(x0), float(x1)), (float(y0), float(y1)), vx)
+
+
+def make_probe(kind: str, channels: int, hidden: int, outputs: int = 1) -> nn.Module:
     if kind == "linear":
-        return nn.Conv2d(channels, 1, 1)
+        return nn.Conv2d(channels, outputs, 1)
     if kind == "conv":
         return nn.Sequential(nn.Conv2d(channels, hidden, 3, padding=1), nn.ReLU(),
-                             nn.Conv2d(hidden, hidden, 3, padding=1), nn.ReLU(), nn.Conv2d(hidden, 1, 1))
+                             nn.Conv2d(hidden, hidden, 3, padding=1), nn.ReLU(), nn.Conv2d(hidden, outputs, 1))
     raise ValueError(f"unknown probe {kind!r}; known: {PROBES}")
 
 
 @torch.no_grad()
-def encoder_features(detector, dataset) -> tuple[torch.Tensor, torch.Tensor]:
-    """The frozen LiDAR BEV map and the occupancy target of every keyframe of ``dataset``.
+def encoder_features(detector, dataset, map_truth=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The frozen LiDAR BEV map and the target of every keyframe of ``dataset``.
 
-    Returns ``(feats [N, C, X, Y] fp32, targets [N, X, Y] bool)``, x-major on the LiDAR grid.
+    ``map_truth``: None for the object-occupancy target; a
+    :class:`~unim2ae.data.segmentation.ground_truth.MapGroundTruth` on :func:`raster_grid` of the detector's grid
+    (and ``dataset``'s dataroot) for the map target.
+
+    Returns ``(feats [N, C, X, Y] fp32, targets)``, x-major on the LiDAR grid: targets ``[N, X, Y]`` bool (objects)
+    or ``[N, 6, X, Y]`` bool (map, ``SEG_CLASSES`` order).
     """
     from unim2ae.data.batch import collate
 
+    if map_truth is not None and tuple(map_truth.grid.shape) != tuple(detector.grid.grid_size[:2]):
+        raise ValueError(f"map probe: the rasters' grid {map_truth.grid.shape} is not the LiDAR BEV grid "
+                         f"{tuple(detector.grid.grid_size[:2])}; use probe.raster_grid(detector.grid)")
     detector.eval()
     feats, targets = [], []
     for i in range(len(dataset)):
         batch = collate([dataset[i]])
         feats.append(detector.lidar_map(batch)[0].float())
-        targets.append(box_occupancy(batch.boxes[0], detector.grid))
+        if map_truth is None:
+            targets.append(box_occupancy(batch.boxes[0], detector.grid))
+        else:
+            masks = map_truth.masks(dataset.keyframes[i], batch.lidar_aug[0].double().numpy())
+            targets.append(torch.from_numpy(masks.copy()))
     return torch.stack(feats), torch.stack(targets)
 
 
@@ -120,26 +154,44 @@ def iou(logits: torch.Tensor, targets: torch.Tensor, threshold: float = 0.5) -> 
     return inter / union if union else math.nan
 
 
+def class_ious(logits: torch.Tensor, targets: torch.Tensor, threshold: float = 0.5) -> tuple[float, ...]:
+    """:func:`iou` of each class of ``logits`` / ``targets [N, K, X, Y]``, pooled over the keyframes."""
+    return tuple(iou(logits[:, k], targets[:, k], threshold) for k in range(targets.shape[1]))
+
+
+def mean_iou(ious: tuple[float, ...]) -> float:
+    """The mean of the classes' IoUs, NaN classes (absent and never predicted) left out; NaN when all are."""
+    kept = [v for v in ious if not math.isnan(v)]
+    return sum(kept) / len(kept) if kept else math.nan
+
+
 def train_probe(kind: str, feats: torch.Tensor, targets: torch.Tensor, cfg: ProbeConfig, seed: int) -> nn.Module:
-    """Fit a ``kind`` probe on ``feats [N, C, X, Y]`` -> ``targets [N, X, Y]`` (class-balanced BCE, Adam)."""
+    """Fit a ``kind`` probe on ``feats [N, C, X, Y]`` -> ``targets [N, X, Y]`` (one output) or ``[N, K, X, Y]``
+    (``K`` outputs, each class balanced by its own positive weight); class-balanced BCE, Adam."""
     gen = torch.Generator().manual_seed(seed)
+    multi = targets.dim() == 4
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        probe = make_probe(kind, feats.shape[1], cfg.hidden)
-    pos = targets.sum().clamp(min=1)
-    pos_weight = ((targets.numel() - pos) / pos).reshape(1)
+        probe = make_probe(kind, feats.shape[1], cfg.hidden, targets.shape[1] if multi else 1)
+    if multi:
+        pos = targets.sum(dim=(0, 2, 3)).clamp(min=1)
+        pos_weight = ((targets[:, 0].numel() - pos) / pos).view(-1, 1, 1)
+    else:
+        pos = targets.sum().clamp(min=1)
+        pos_weight = ((targets.numel() - pos) / pos).reshape(1)
     loss_fn = nn.BCEWithLogitsLoss(pos_weight=pos_weight)
     opt = torch.optim.Adam(probe.parameters(), lr=cfg.lr)
     y = targets.float()
     with torch.enable_grad():
-        _fit(probe, opt, loss_fn, feats, y, cfg, gen)
+        _fit(probe, opt, loss_fn, feats, y, cfg, gen, multi)
     return probe.eval()
 
 
-def _fit(probe, opt, loss_fn, feats, y, cfg: ProbeConfig, gen) -> None:
+def _fit(probe, opt, loss_fn, feats, y, cfg: ProbeConfig, gen, multi: bool = False) -> None:
     for _ in range(cfg.steps):
         idx = torch.randint(0, feats.shape[0], (min(cfg.batch, feats.shape[0]),), generator=gen)
-        loss = loss_fn(probe(feats[idx])[:, 0], y[idx])
+        out = probe(feats[idx])
+        loss = loss_fn(out if multi else out[:, 0], y[idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -149,7 +201,8 @@ def _fit(probe, opt, loss_fn, feats, y, cfg: ProbeConfig, gen) -> None:
 class ProbeResult:
     """One probe of one encoder: the held-out IoU (percent) and the training IoU (percent) for reference;
     ``feature_rank`` the :func:`effective_rank` of the encoder's raw held-out features (the same for each probe
-    of an encoder)."""
+    of an encoder). ``target`` (:data:`TARGETS`): for ``map`` the IoUs are the mean over classes and
+    ``class_iou`` the held-out IoU (percent) of each class of ``SEG_CLASSES``."""
 
     variant: str
     probe: str
@@ -157,6 +210,13 @@ class ProbeResult:
     val_iou: float
     train_iou: float
     feature_rank: float = math.nan
+    target: str = "objects"
+    class_iou: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.target not in TARGETS:
+            raise ValueError(f"unknown probe target {self.target!r}; known: {TARGETS}")
+        object.__setattr__(self, "class_iou", tuple(float(v) for v in self.class_iou))
 
 
 def standardise(train: torch.Tensor, *others: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -168,10 +228,14 @@ def standardise(train: torch.Tensor, *others: torch.Tensor) -> tuple[torch.Tenso
     return tuple((x - mean) / std for x in (train, *others))
 
 
-def run_probes(detector, train_set, val_set, variant: str, seeds: int, cfg: ProbeConfig) -> list[ProbeResult]:
-    """Every probe kind x seed ``0..seeds-1`` on the frozen encoder of ``detector``."""
-    tr_x, tr_y = encoder_features(detector, train_set)
-    va_x, va_y = encoder_features(detector, val_set)
+def run_probes(detector, train_set, val_set, variant: str, seeds: int, cfg: ProbeConfig,
+               map_truths=None) -> list[ProbeResult]:
+    """Every probe kind x seed ``0..seeds-1`` on the frozen encoder of ``detector``; ``map_truths``:
+    ``(train, val)`` :class:`~unim2ae.data.segmentation.ground_truth.MapGroundTruth` on :func:`raster_grid` for
+    the map target (None: objects)."""
+    tr_truth, va_truth = map_truths if map_truths is not None else (None, None)
+    tr_x, tr_y = encoder_features(detector, train_set, tr_truth)
+    va_x, va_y = encoder_features(detector, val_set, va_truth)
     rank = effective_rank(va_x)
     tr_x, va_x = standardise(tr_x, va_x)
     out = []
@@ -179,8 +243,14 @@ def run_probes(detector, train_set, val_set, variant: str, seeds: int, cfg: Prob
         for s in range(seeds):
             probe = train_probe(kind, tr_x, tr_y, cfg, seed=s)
             with torch.no_grad():
-                out.append(ProbeResult(variant, kind, s, 100 * iou(probe(va_x)[:, 0], va_y, cfg.threshold),
-                                       100 * iou(probe(tr_x)[:, 0], tr_y, cfg.threshold), rank))
+                if map_truths is None:
+                    out.append(ProbeResult(variant, kind, s, 100 * iou(probe(va_x)[:, 0], va_y, cfg.threshold),
+                                           100 * iou(probe(tr_x)[:, 0], tr_y, cfg.threshold), rank))
+                    continue
+                va = class_ious(probe(va_x), va_y, cfg.threshold)
+                tr = class_ious(probe(tr_x), tr_y, cfg.threshold)
+                out.append(ProbeResult(variant, kind, s, 100 * mean_iou(va), 100 * mean_iou(tr), rank, "map",
+                                       tuple(100 * v for v in va)))
     return out
 
 

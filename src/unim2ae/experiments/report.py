@@ -119,15 +119,38 @@ def claim_lines(table: Table, rows: Sequence[dict]) -> list[str]:
 
 
 def render_probes(probes: Sequence, budget: Budget) -> str:
-    """The frozen-probe table: held-out occupancy IoU per encoder and probe (mean ± std over probe seeds)."""
+    """The frozen-probe tables, one per target: held-out IoU per encoder and probe (mean ± std over probe seeds;
+    the map target's is the mean over classes, with each class's IoU in a second table), and a claim line per
+    pre-trained encoder and probe against the random encoder."""
+    from unim2ae.experiments.probe import TARGETS
+
+    parts = []
+    for target in TARGETS:
+        sel = [p for p in probes if getattr(p, "target", "objects") == target]
+        if sel:
+            parts.append(_render_probe_target(sel, budget, target))
+    return "\n\n".join(parts)
+
+
+_PROBE_TEXT = {
+    "objects": ("BEV object occupancy", "which BEV cells lie inside a GT box (any class); IoU (%) of the cells"),
+    "map": ("BEV map layers", "the six map-segmentation classes of each BEV cell (the rasters the segmentation "
+            "runs learn, on the LiDAR grid; one output and class-balanced BCE per class); mean over the classes of "
+            "the IoU (%) of the cells"),
+}
+
+
+def _render_probe_target(probes: Sequence, budget: Budget, target: str) -> str:
+    from unim2ae.data.segmentation.rasters import SEG_CLASSES
     from unim2ae.experiments.probe import PROBES
 
     names = list(dict.fromkeys(p.variant for p in probes))
     cfg = budget.probe
-    lines = ["### Frozen probe: BEV object occupancy from the frozen LiDAR encoder", "",
+    what, scored = _PROBE_TEXT[target]
+    lines = [f"### Frozen probe: {what} from the frozen LiDAR encoder", "",
              f"The detector's LiDAR encoder, frozen; its BEV features standardised per channel (training-set "
              f"statistics); a probe trained for {cfg.steps} Adam steps (lr {cfg.lr}) on the "
-             "training keyframes predicts which BEV cells lie inside a GT box (any class); IoU (%) of the cells with "
+             f"training keyframes predicts {scored} with "
              f"probability > {cfg.threshold} on the held-out keyframes (training-set IoU in brackets). Seeds are the "
              "probe's initialisation; the random encoder is the detector's initialisation at seed 0. Feature rank: "
              "the effective rank of the raw held-out features (exp of the entropy of their normalised squared "
@@ -143,13 +166,25 @@ def render_probes(probes: Sequence, budget: Budget) -> str:
         rank = next((p.feature_rank for p in probes if p.variant == name), math.nan)
         rank_cell = "—" if math.isnan(rank) else f"{rank:.2f}"
         lines.append(f"| {variant(name).label} | " + " | ".join(cells) + f" | {rank_cell} | {seeds} |")
+    if target == "map":
+        lines += ["", "Held-out IoU (%) per class (mean over probe seeds; — where the held-out keyframes have none "
+                  "and the probe predicts none):", "",
+                  "| encoder | probe | " + " | ".join(SEG_CLASSES) + " |",
+                  "|---|---|" + "---|" * len(SEG_CLASSES)]
+        for name in names:
+            for k in PROBES:
+                sel = [p for p in probes if p.variant == name and p.probe == k and p.class_iou]
+                cols = [mean_std([p.class_iou[c] for p in sel if not math.isnan(p.class_iou[c])])[0]
+                        for c in range(len(SEG_CLASSES))]
+                lines.append(f"| {variant(name).label} | {k} | "
+                             + " | ".join("—" if math.isnan(v) else f"{v:.1f}" for v in cols) + " |")
     lines.append("")
     for name in (n for n in names if n != "scratch" and "scratch" in names):
         for k in PROBES:
             ours = {p.seed: p.val_iou for p in probes if p.variant == name and p.probe == k}
             rand = {p.seed: p.val_iou for p in probes if p.variant == "scratch" and p.probe == k}
             diffs = tuple(ours[s] - rand[s] for s in sorted(set(ours) & set(rand)))
-            text = f"{variant(name).label} > random encoder ({k} probe, held-out IoU)"
+            text = f"{variant(name).label} > random encoder ({k} probe, held-out {'m' if target == 'map' else ''}IoU)"
             lines.append(f"- {text}: {judge_differences(None, diffs, 'IoU').detail}")
     return "\n".join(lines)
 

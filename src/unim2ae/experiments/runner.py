@@ -28,7 +28,7 @@ from pathlib import Path
 
 from unim2ae.experiments.budgets import Budget
 from unim2ae.experiments.tables import TABLES, Table
-from unim2ae.experiments.tasks import TASKS, Source
+from unim2ae.experiments.tasks import TASKS, Segmentation, Source
 from unim2ae.experiments.variants import variant
 from unim2ae.train.checkpoint import latest_checkpoint
 from unim2ae.train.logging import read_metrics
@@ -75,14 +75,24 @@ class PretrainJob:
 @dataclass(frozen=True)
 class ProbeJob:
     """The frozen probe (:mod:`.probe`) of variant ``variant``'s LiDAR encoder, ``seeds`` probe seeds: its first
-    pre-training's export, or a random encoder for ``scratch``."""
+    pre-training's export, or a random encoder for ``scratch``; ``target`` (:data:`.probe.TARGETS`) what it
+    predicts (``objects``: ``probe/<variant>.json``; ``map``: ``probe/map/<variant>.json``)."""
 
     variant: str
     seeds: int = 1
+    target: str = "objects"
 
     @property
     def rel_dir(self) -> str:
-        return f"probe/{self.variant}.json"
+        return probe_rel_path(self.variant, self.target)
+
+
+def probe_rel_path(name: str, target: str = "objects") -> str:
+    from unim2ae.experiments.probe import TARGETS
+
+    if target not in TARGETS:
+        raise ValueError(f"unknown probe target {target!r}; known: {TARGETS}")
+    return f"probe/{name}.json" if target == "objects" else f"probe/{target}/{name}.json"
 
 
 @dataclass(frozen=True)
@@ -101,11 +111,14 @@ class Plan:
 
     def probe_jobs(self, budget: Budget, seeds: int) -> tuple[ProbeJob, ...]:
         """The frozen probes of ``budget`` (none without its probe protocol, or when it writes commands): the
-        random encoder and each pre-training with a LiDAR encoder."""
+        random encoder and each pre-training with a LiDAR encoder, predicting objects, and, when the plan has a
+        segmentation run, the same encoders predicting the map layers."""
         if budget.probe is None or not budget.in_process:
             return ()
-        return tuple(ProbeJob(name, seeds) for name in ("scratch", *(v for v in self.pretrain
-                                                                       if variant(v).has_lidar)))
+        names = ("scratch", *(v for v in self.pretrain if variant(v).has_lidar))
+        targets = ("objects", "map") if any(isinstance(TASKS[j.task], Segmentation) for j in self.finetune) \
+            else ("objects",)
+        return tuple(ProbeJob(name, seeds, target) for target in targets for name in names)
 
 
 def stage1_job(job: FinetuneJob) -> FinetuneJob | None:
@@ -307,15 +320,15 @@ class Reproduction:
         return task.read_metrics(eval_dir)
 
     # -- the frozen probe
-    def probe_path(self, name: str) -> Path:
-        return self.out / ProbeJob(name).rel_dir
+    def probe_path(self, name: str, target: str = "objects") -> Path:
+        return self.out / probe_rel_path(name, target)
 
-    def stored_probe(self, name: str, seeds: int):
-        """The stored frozen-probe results of ``name`` when they are current (this protocol, newer than the
-        export, ``seeds`` seeds), else ``[]``; computes nothing."""
+    def stored_probe(self, name: str, seeds: int, target: str = "objects"):
+        """The stored frozen-probe results of ``name`` (predicting ``target``) when they are current (this
+        protocol, newer than the export, ``seeds`` seeds), else ``[]``; computes nothing."""
         from unim2ae.experiments import probe
 
-        v, path = variant(name), self.probe_path(name)
+        v, path = variant(name), self.probe_path(name, target)
         export = self.export_path(name) if v.pretrained else None
         if not path.is_file() or (export is not None and (not export.is_file()
                                                          or path.stat().st_mtime < export.stat().st_mtime)):
@@ -323,17 +336,18 @@ class Reproduction:
         results = probe.read_results(path)
         return [r for r in results if r.seed < seeds] if len({r.seed for r in results}) >= seeds else []
 
-    def ensure_probe(self, name: str, seeds: int):
-        """The frozen-probe results of variant ``name`` (its export, or a random encoder for ``scratch``);
-        recomputed only when missing, older than the export, or with fewer seeds."""
+    def ensure_probe(self, name: str, seeds: int, target: str = "objects"):
+        """The frozen-probe results of variant ``name`` (its export, or a random encoder for ``scratch``) predicting
+        ``target``; recomputed only when missing, older than the export, or with fewer seeds."""
+        from unim2ae.data.segmentation import MapGroundTruth
         from unim2ae.downstream.init import load_pretrained
         from unim2ae.downstream.run_config import build_dataset, build_model, resolve
         from unim2ae.experiments import probe
         from unim2ae.train.run_config import DataSource
 
-        b, v, path = self.budget, variant(name), self.probe_path(name)
+        b, v, path = self.budget, variant(name), self.probe_path(name, target)
         export = self.export_path(name) if v.pretrained else None
-        found = self.stored_probe(name, seeds)
+        found = self.stored_probe(name, seeds, target)
         if found:
             self.actions.append((str(path.relative_to(self.out)), "complete"))
             return found
@@ -345,9 +359,14 @@ class Reproduction:
         if export is not None:
             load_pretrained(detector, export)
         val_cfg = dataclasses.replace(cfg, source=DataSource(self.val.root, self.val.version, self.val.split))
-        self.log(f"reproduce: frozen probe of {name} ({'export ' + str(export) if export else 'random encoder'})")
+        self.log(f"reproduce: frozen probe of {name} ({'export ' + str(export) if export else 'random encoder'}), "
+                 f"predicting {target}")
+        truths = None
+        if target == "map":
+            grid = probe.raster_grid(detector.grid)
+            truths = tuple(MapGroundTruth(s.root, s.version, grid=grid) for s in (self.train, self.val))
         results = probe.run_probes(detector, build_dataset(cfg, train=False), build_dataset(val_cfg, train=False),
-                                   name, seeds, b.probe)
+                                   name, seeds, b.probe, truths)
         probe.write_results(path, results, str(export) if export else "random init")
         return results
 
