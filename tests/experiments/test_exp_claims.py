@@ -71,3 +71,30 @@ def test_results_csv_rows_without_a_pretrain_seed_started_from_the_first_pretrai
     back = {r["run"]: r for r in read_results(path)}
     assert back["detection/unim2ae/f020/seed0"]["pretrain_seed"] == 0
     assert back["detection/unim2ae/f020/seed1_pre1"]["pretrain_seed"] == 1
+
+
+def test_map_probe_section_reports_the_mean_and_each_class_and_judges_against_the_random_encoder():
+    from unim2ae.experiments.budgets import BUDGETS
+    from unim2ae.experiments.probe import ProbeResult
+    from unim2ae.experiments.report import render_probes
+
+    nan = float("nan")
+
+    def res(name, kind, seed, miou, classes, target="map"):
+        return ProbeResult(name, kind, seed, miou, miou + 5, 4.0, target, classes)
+
+    probes = [res("scratch", k, s, 20.0 + s, (50.0, 10.0, 30.0, nan, 0.0, 30.0 + s)) for k in ("linear", "conv")
+              for s in range(3)]
+    probes += [res("unim2ae", k, s, 25.0 + 2 * s, (60.0, 10.0, 30.0, nan, 0.0, 50.0)) for k in ("linear", "conv")
+               for s in range(3)]
+    probes += [ProbeResult("scratch", k, 0, 9.0, 9.0) for k in ("linear", "conv")]  # an object probe beside them
+    text = render_probes(probes, BUDGETS["cpu"])
+    objects, maps = text.split("### Frozen probe: BEV map layers")
+    assert "BEV object occupancy" in objects and "| 9.0 (9.0) |" in objects and "map" not in objects.split("\n")[0]
+    table = maps.split("| encoder | probe |")[1]
+    scratch_conv = next(line for line in table.splitlines() if line.startswith("| Random (scratch) | conv |"))
+    # per class: the mean over probe seeds; a class that was never there nor predicted is a dash
+    assert scratch_conv.split("|")[3:9] == [" 50.0 ", " 10.0 ", " 30.0 ", " — ", " 0.0 ", " 31.0 "]
+    # the mean IoU per encoder, mean +- std over the probe seeds, and the paired claim (+5, +6, +7: holds)
+    assert "| 21.0 ± 1.0 (26.0) |" in maps and "| 27.0 ± 2.0 (32.0) |" in maps
+    assert "> random encoder (conv probe, held-out mIoU): holds, +6.0 ± 1.0 IoU over 3 seeds" in maps
