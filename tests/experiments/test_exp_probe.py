@@ -172,3 +172,29 @@ def test_map_probe_results_keep_their_target_and_classes(tmp_path):
     assert back.val_iou == 40.0 and isinstance(back.class_iou, tuple)
     with pytest.raises(ValueError, match="unknown probe target"):
         ProbeResult("scratch", "conv", 0, 1.0, 1.0, target="lanes")
+
+
+def test_map_probe_raster_puts_a_known_polygon_at_its_x_major_lidar_cells(tmp_path):
+    """A walkway 4 m long in x and 1.2 m wide in y, 10 m ahead of a LiDAR facing east: on the raster of the LiDAR grid
+    it covers about 10 cells along axis 0 (x) and 3 along axis 1 (y), where the LiDAR grid has those metres."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "data" / "segmentation"))
+    from seg_testlib import write_expansion
+
+    from unim2ae.data.segmentation import SEG_CLASSES, load_map, map_masks
+    from unim2ae.experiments.probe import raster_grid
+    from unim2ae.geometry.transforms import rigid_matrix
+
+    write_expansion(tmp_path, "boston-seaport", {"walkway": [[(510.0, 479.9), (514.0, 479.9), (514.0, 481.1),
+                                                              (510.0, 481.1)]]}, {})
+    lidar = VoxelGrid(point_cloud_range=(-25.6, -25.6, -5.0, 25.6, 25.6, 3.0), voxel_size=(0.4, 0.4, 8.0))
+    masks = map_masks(load_map(tmp_path, "boston-seaport"), rigid_matrix([500.0, 500.0, 1.8], [1.0, 0.0, 0.0, 0.0]),
+                      grid=raster_grid(lidar))
+    assert masks.shape == (6, 128, 128)
+    ix, iy = np.nonzero(masks[SEG_CLASSES.index("walkway")])
+    x = -25.6 + 0.4 * ix  # the devkit's cell centres (half a cell off the nominal ones, as every raster)
+    y = -25.6 + 0.4 * iy
+    assert 9.5 <= x.min() and x.max() <= 14.5 and -20.6 <= y.min() and y.max() <= -18.4  # x 10..14, y -20.1..-18.9
+    assert len(set(ix)) >= 9 and len(set(iy)) <= 4  # long along axis 0 = x, short along axis 1 = y
