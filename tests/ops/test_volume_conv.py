@@ -92,9 +92,11 @@ def test_the_permuted_path_is_fp32_cpu_only():
         assert not z_first(x)
 
 
-def test_under_cpu_bf16_autocast_it_is_the_plain_module_with_finite_weight_gradients():
+def test_under_cpu_bf16_autocast_it_is_the_plain_module_with_finite_weight_gradients(monkeypatch):
     """The shape where oneDNN's bf16 weight gradient of the permuted layout is non-finite (the tiny preset's
-    LiDAR volume conv, [1, 32, 64, 64, 2] -> 24): the module keeps the plain computation, bit for bit."""
+    LiDAR volume conv, [1, 32, 64, 64, 2] -> 24): on a CPU with oneDNN's bf16 kernels the module keeps the plain
+    computation, bit for bit."""
+    monkeypatch.setattr(volume_conv, "onednn_runs", lambda dtype: True)
     torch.manual_seed(2)
     ref = nn.Conv3d(32, 24, 3, padding=1, bias=False)
     ours = VolumeConv3d(32, 24, 3, padding=1, bias=False)
@@ -129,3 +131,44 @@ def test_below_the_channel_threshold_it_is_the_plain_convolution(monkeypatch):
     ours.load_state_dict(ref.state_dict())
     x = torch.randn(1, 8, 6, 6, 2)
     assert torch.equal(ours(x), ref(x))  # the same kernel, bit for bit
+
+
+def test_half_in_fp32_only_on_a_cpu_without_the_half_kernels(monkeypatch):
+    x = torch.zeros(1, 1, 2, 2, 1)
+    monkeypatch.setattr(volume_conv, "onednn_runs", lambda dtype: dtype not in (torch.bfloat16, torch.float16))
+    assert volume_conv.half_in_fp32(x) is None and volume_conv.half_in_fp32(x.double()) is None
+    assert volume_conv.half_in_fp32(x.bfloat16()) == torch.bfloat16
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert volume_conv.half_in_fp32(x) == torch.bfloat16
+    with torch.autocast("cpu", dtype=torch.float16):
+        assert volume_conv.half_in_fp32(x) == torch.float16
+    monkeypatch.setattr(volume_conv, "onednn_runs", lambda dtype: True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert volume_conv.half_in_fp32(x) is None
+
+
+@pytest.mark.parametrize("cls, kw", [(VolumeConv3d, CONV_CASES[2]), (VolumeConv3d, CONV_CASES[1]),
+                                     (VolumeConvTranspose3d, TRANSPOSE_CASES[1])])
+def test_without_the_half_kernels_autocast_gets_the_fp32_convolution_in_bf16(monkeypatch, cls, kw):
+    """On a CPU without oneDNN's bf16 kernels (forced here), under bf16 autocast: the output is bf16, as autocast
+    gives, and is the fp32 convolution rounded once (permuted path included); the gradients are the fp32 ones of
+    that bf16 output; the parameters stay fp32."""
+    monkeypatch.setattr(volume_conv, "onednn_runs", lambda dtype: dtype not in (torch.bfloat16, torch.float16))
+    torch.manual_seed(4)
+    ours = cls(**kw)
+    x = torch.randn(2, 4, 6, 5, 4)
+    want = ours(x).detach()  # fp32, the same module
+    x1 = x.clone().requires_grad_()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = ours(x1)
+    assert y.dtype == torch.bfloat16 and ours.weight.dtype == torch.float32
+    assert torch.equal(y, want.to(torch.bfloat16))
+    y.float().sum().backward()
+    ref = cls(**kw)
+    ref.load_state_dict(ours.state_dict())
+    x2 = x.clone().requires_grad_()
+    ref(x2).sum().backward()  # d(sum)/d(out) = 1 either way: the fp32 gradients exactly
+    torch.testing.assert_close(x1.grad, x2.grad, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(ours.weight.grad, ref.weight.grad, rtol=1e-6, atol=1e-6)
+    # a bf16 input outside autocast: the same fp32 computation, bf16 out
+    assert torch.equal(ours(x.bfloat16()), ours(x.bfloat16().float()).to(torch.bfloat16))

@@ -22,6 +22,14 @@ The permuted path is taken for fp32 / fp64 on the CPU only. Under CPU bf16 autoc
 channel count tried) is non-finite in torch 2.13 (``[Z, 32, 32]``, ``[Z, 48, 48]`` and the x-major ``[64, 64, Z]``
 are fine), so low-precision inputs and autocast keep the plain module's computation. On other devices the plain
 module runs too (cuDNN's choice of layout is not measured yet).
+
+That bf16 path is oneDNN's, and oneDNN has bf16 (fp16) kernels only on CPUs with AVX512-BF16 or AMX (AVX512-FP16 /
+AMX-FP16). Elsewhere (an AVX2 CPU) torch's CPU convolution in bf16 is its slow reference loop: the paper preset's
+camera-volume convolution on a 32 m crop took 15.9 s per call in bf16 (profile: ``aten::slow_conv3d_forward``,
+223 of a 313 s forward + backward) against a fraction of a second in fp32. So on such a CPU (:func:`half_in_fp32`)
+a half-precision convolution (autocast's or the input's dtype) is computed in fp32 with autocast off, by the
+fp32 path above, and its output cast to that dtype: what follows sees the dtype autocast would have given, and the
+values are the fp32 convolution's rounded once (closer to fp32 than the bf16 kernel).
 """
 
 from __future__ import annotations
@@ -40,6 +48,32 @@ def z_first(x: torch.Tensor) -> bool:
     return x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64) and not torch.is_autocast_enabled("cpu")
 
 
+def onednn_runs(dtype: torch.dtype) -> bool:
+    """Whether oneDNN has CPU kernels for ``dtype`` on this CPU (always for fp32 / fp64; bf16 needs AVX512-BF16 or
+    AMX, fp16 AVX512-FP16 or AMX-FP16)."""
+    if dtype == torch.bfloat16:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    if dtype == torch.float16:
+        return bool(torch.ops.mkldnn._is_mkldnn_fp16_supported())
+    return True
+
+
+def half_in_fp32(x: torch.Tensor) -> torch.dtype | None:
+    """The half dtype a CPU convolution of ``x`` would run in (autocast's when CPU autocast is on, else ``x``'s)
+    when this CPU has no oneDNN kernel for it: the volume convolutions then compute in fp32 and return that dtype.
+    None where the convolution runs as it is (fp32 / fp64, a CPU with the kernels, another device)."""
+    if x.device.type != "cpu":
+        return None
+    dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
+    if dtype not in (torch.bfloat16, torch.float16) or onednn_runs(dtype):
+        return None
+    return dtype
+
+
+def _fp32(t: torch.Tensor | None) -> torch.Tensor | None:
+    return None if t is None else t.float()
+
+
 def _zxy(t: tuple[int, int, int]) -> tuple[int, int, int]:
     """A per-axis ``(x, y, z)`` argument in the permuted order ``(z, x, y)``."""
     return (t[2], t[0], t[1])
@@ -47,7 +81,7 @@ def _zxy(t: tuple[int, int, int]) -> tuple[int, int, int]:
 
 class VolumeConv3d(nn.Conv3d):
     """``nn.Conv3d`` on ``[B, C, X, Y, Z]`` volumes, computed as ``[B, C, Z, X, Y]`` where :func:`z_first` and
-    from :data:`Z_FIRST_MIN_CHANNELS` input channels (zero padding only)."""
+    from :data:`Z_FIRST_MIN_CHANNELS` input channels (zero padding only); in fp32 where :func:`half_in_fp32`."""
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -57,16 +91,23 @@ class VolumeConv3d(nn.Conv3d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() != 5:
             raise ValueError(f"VolumeConv3d: expected [B, C, X, Y, Z], got {tuple(x.shape)}")
+        half = half_in_fp32(x)
+        if half is not None:
+            with torch.autocast("cpu", enabled=False):
+                return self._conv(x.float(), self.weight.float(), _fp32(self.bias)).to(half)
+        return self._conv(x, self.weight, self.bias)
+
+    def _conv(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
         if self.in_channels < Z_FIRST_MIN_CHANNELS or not z_first(x):
-            return super().forward(x)
-        y = F.conv3d(x.permute(_TO_ZXY), self.weight.permute(_TO_ZXY), self.bias, _zxy(self.stride),
+            return self._conv_forward(x, weight, bias)
+        y = F.conv3d(x.permute(_TO_ZXY), weight.permute(_TO_ZXY), bias, _zxy(self.stride),
                      _zxy(self.padding), _zxy(self.dilation), self.groups)
         return y.permute(_TO_XYZ).contiguous()
 
 
 class VolumeConvTranspose3d(nn.ConvTranspose3d):
     """``nn.ConvTranspose3d`` on ``[B, C, X, Y, Z]`` volumes, computed as ``[B, C, Z, X, Y]`` where
-    :func:`z_first`."""
+    :func:`z_first`; in fp32 where :func:`half_in_fp32`."""
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -78,8 +119,16 @@ class VolumeConvTranspose3d(nn.ConvTranspose3d):
             raise ValueError(f"VolumeConvTranspose3d: expected [B, C, X, Y, Z], got {tuple(x.shape)}")
         if output_size is not None:
             raise ValueError("VolumeConvTranspose3d: output_size is not supported; set output_padding")
+        half = half_in_fp32(x)
+        if half is not None:
+            with torch.autocast("cpu", enabled=False):
+                return self._conv(x.float(), self.weight.float(), _fp32(self.bias)).to(half)
+        return self._conv(x, self.weight, self.bias)
+
+    def _conv(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
         if not z_first(x):
-            return super().forward(x)
-        y = F.conv_transpose3d(x.permute(_TO_ZXY), self.weight.permute(_TO_ZXY), self.bias, _zxy(self.stride),
+            return F.conv_transpose3d(x, weight, bias, self.stride, self.padding, self.output_padding, self.groups,
+                                      self.dilation)
+        y = F.conv_transpose3d(x.permute(_TO_ZXY), weight.permute(_TO_ZXY), bias, _zxy(self.stride),
                                _zxy(self.padding), _zxy(self.output_padding), self.groups, _zxy(self.dilation))
         return y.permute(_TO_XYZ).contiguous()
