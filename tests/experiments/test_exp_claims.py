@@ -98,3 +98,21 @@ def test_map_probe_section_reports_the_mean_and_each_class_and_judges_against_th
     # the mean IoU per encoder, mean +- std over the probe seeds, and the paired claim (+5, +6, +7: holds)
     assert "| 21.0 ± 1.0 (26.0) |" in maps and "| 27.0 ± 2.0 (32.0) |" in maps
     assert "> random encoder (conv probe, held-out mIoU): holds, +6.0 ± 1.0 IoU over 3 seeds" in maps
+
+
+def test_camera_map_probe_has_its_own_section_naming_the_camera_encoder():
+    from unim2ae.experiments.budgets import BUDGETS
+    from unim2ae.experiments.probe import ProbeResult
+    from unim2ae.experiments.report import render_probes
+
+    classes = (50.0, 10.0, 30.0, 5.0, 0.0, 20.0)
+    probes = [ProbeResult(n, k, s, m + s, m, 10.0, target, classes) for n, m in (("scratch", 20.0), ("unim2ae", 18.0))
+              for k in ("linear", "conv") for s in range(3) for target in ("map", "camera_map")]
+    text = render_probes(probes, BUDGETS["cpu"])
+    lidar, camera = text.split("### Frozen probe: BEV map layers from the frozen camera encoder")
+    assert "### Frozen probe: BEV map layers from the frozen LiDAR encoder" in lidar
+    assert "sampled on the ground" in camera and "sampled on the ground" not in lidar
+    assert "| camera_map |" not in camera and "| drivable_area |" in camera
+    # the pre-trained encoder is 2 below the random one for every seed: reversed, in the camera section too
+    claim = "> random encoder (conv probe, held-out mIoU): does not hold at this scale (reversed), -2.0 ± 0.0 IoU"
+    assert claim + " over 3 seeds" in camera

@@ -82,9 +82,18 @@ def test_fusion_detection_plans_its_stage1_run_first():
     assert plan.probe_jobs(BUDGETS["full"], seeds=2) == ()  # a budget that writes commands probes nothing
     # a plan with a segmentation run also probes the same encoders for the map layers, in their own files
     seg = make_plan(BUDGETS["smoke"], ["segmentation"], seeds=1)
+    # (LiDAR encoders), and the camera encoders for the map read on the ground (camera_map)
     assert seg.probe_jobs(BUDGETS["smoke"], seeds=1) == (
-        ProbeJob("scratch", 1), ProbeJob("unim2ae", 1), ProbeJob("scratch", 1, "map"), ProbeJob("unim2ae", 1, "map"))
+        ProbeJob("scratch", 1), ProbeJob("unim2ae", 1), ProbeJob("scratch", 1, "map"), ProbeJob("unim2ae", 1, "map"),
+        ProbeJob("scratch", 1, "camera_map"), ProbeJob("unim2ae", 1, "camera_map"))
     assert ProbeJob("unim2ae", 1, "map").rel_dir == "probe/map/unim2ae.json"
+    assert ProbeJob("unim2ae", 1, "camera_map").rel_dir == "probe/camera_map/unim2ae.json"
+    # a pre-training without a camera encoder has no camera probe, one without a LiDAR encoder no LiDAR probe
+    mixed = dataclasses.replace(seg, pretrain=("lidar_only", "camera_only"))
+    assert mixed.probe_jobs(BUDGETS["smoke"], seeds=1) == (
+        ProbeJob("scratch", 1), ProbeJob("lidar_only", 1), ProbeJob("scratch", 1, "map"),
+        ProbeJob("lidar_only", 1, "map"), ProbeJob("scratch", 1, "camera_map"),
+        ProbeJob("camera_only", 1, "camera_map"))
     assert ProbeJob("unim2ae", 1).rel_dir == "probe/unim2ae.json"
     map_graph = dependencies([pre], seg.finetune, seg.probe_jobs(BUDGETS["smoke"], seeds=1))
     assert map_graph[ProbeJob("unim2ae", 1, "map")] == {pre} and map_graph[ProbeJob("scratch", 1, "map")] == set()

@@ -100,6 +100,15 @@ def test_smoke_reports_every_table_from_complete_rows(smoke):
         assert {(r.probe, r.seed, r.target) for r in res} == {("linear", 0, "map"), ("conv", 0, "map")}
         assert all(len(r.class_iou) == 6 and 0.0 <= r.val_iou <= 100.0 for r in res)
     assert "### Frozen probe: BEV map layers" in text and "| drivable_area |" in text
+    # and every probed camera encoder (the random one, each pre-training with a camera) for the map on the ground
+    cameras = {p.stem for p in (smoke / "probe" / "camera_map").glob("*.json")}
+    assert cameras == {"scratch"} | {v.name for v in map(variant, {r["variant"] for r in rows}) if v.pretrained
+                                     and v.name != "lidar_only"}
+    for name in cameras:
+        res = read_results(smoke / "probe" / "camera_map" / f"{name}.json")
+        assert {(r.probe, r.seed, r.target) for r in res} == {("linear", 0, "camera_map"), ("conv", 0, "camera_map")}
+        assert all(len(r.class_iou) == 6 and 0.0 <= r.val_iou <= 100.0 for r in res)
+    assert "### Frozen probe: BEV map layers from the frozen camera encoder" in text
     assert "> random encoder (conv probe, held-out mIoU): not enough seeds" in text
 
 

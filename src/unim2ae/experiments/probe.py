@@ -35,7 +35,7 @@ from torch import nn
 from unim2ae.geometry.voxel_grid import VoxelGrid
 
 PROBES = ("linear", "conv")
-TARGETS = ("objects", "map")
+TARGETS = ("objects", "map", "camera_map")
 # bumped whenever the protocol changes, so that stored results of another protocol are recomputed
 # (1: raw features; 2: features standardised per channel with the training statistics; 3: 2 + the features'
 # effective rank)
@@ -236,6 +236,16 @@ def run_probes(detector, train_set, val_set, variant: str, seeds: int, cfg: Prob
     tr_truth, va_truth = map_truths if map_truths is not None else (None, None)
     tr_x, tr_y = encoder_features(detector, train_set, tr_truth)
     va_x, va_y = encoder_features(detector, val_set, va_truth)
+    return fit_and_score(tr_x, tr_y, va_x, va_y, variant, seeds, cfg, "objects" if map_truths is None else "map")
+
+
+def fit_and_score(tr_x: torch.Tensor, tr_y: torch.Tensor, va_x: torch.Tensor, va_y: torch.Tensor, variant: str,
+                  seeds: int, cfg: ProbeConfig, target: str = "objects") -> list[ProbeResult]:
+    """Every probe kind x seed on frozen features ``[N, C, X, Y]`` (training ``tr_*``, held-out ``va_*``):
+    standardised with the training statistics, each probe trained on the training keyframes and scored on both.
+    Targets ``[N, X, Y]`` (``objects``) or ``[N, K, X, Y]`` (the map targets: scored by the mean class IoU)."""
+    if target not in TARGETS:
+        raise ValueError(f"unknown probe target {target!r}; known: {TARGETS}")
     rank = effective_rank(va_x)
     tr_x, va_x = standardise(tr_x, va_x)
     out = []
@@ -243,13 +253,13 @@ def run_probes(detector, train_set, val_set, variant: str, seeds: int, cfg: Prob
         for s in range(seeds):
             probe = train_probe(kind, tr_x, tr_y, cfg, seed=s)
             with torch.no_grad():
-                if map_truths is None:
+                if target == "objects":
                     out.append(ProbeResult(variant, kind, s, 100 * iou(probe(va_x)[:, 0], va_y, cfg.threshold),
                                            100 * iou(probe(tr_x)[:, 0], tr_y, cfg.threshold), rank))
                     continue
                 va = class_ious(probe(va_x), va_y, cfg.threshold)
                 tr = class_ious(probe(tr_x), tr_y, cfg.threshold)
-                out.append(ProbeResult(variant, kind, s, 100 * mean_iou(va), 100 * mean_iou(tr), rank, "map",
+                out.append(ProbeResult(variant, kind, s, 100 * mean_iou(va), 100 * mean_iou(tr), rank, target,
                                        tuple(100 * v for v in va)))
     return out
 

@@ -137,6 +137,15 @@ _PROBE_TEXT = {
     "map": ("BEV map layers", "the six map-segmentation classes of each BEV cell (the rasters the segmentation "
             "runs learn, on the LiDAR grid; one output and class-balanced BCE per class); mean over the classes of "
             "the IoU (%) of the cells"),
+    "camera_map": ("BEV map layers", "the six map-segmentation classes of each BEV cell (the rasters of the map "
+                   "probe above, on the LiDAR grid); mean over the classes of the IoU (%) of the cells"),
+}
+_PROBE_ENCODER = {
+    "objects": ("LiDAR", "The detector's LiDAR encoder, frozen; its BEV features"),
+    "map": ("LiDAR", "The detector's LiDAR encoder, frozen; its BEV features"),
+    "camera_map": ("camera", "The camera-only segmentation model's Swin, frozen; its out-stage image features "
+                   "sampled on the ground (ego z = 0) under the centre of each LiDAR BEV cell and averaged over "
+                   "the cameras that see it (zeros where none does; no learned view transform),"),
 }
 
 
@@ -147,12 +156,13 @@ def _render_probe_target(probes: Sequence, budget: Budget, target: str) -> str:
     names = list(dict.fromkeys(p.variant for p in probes))
     cfg = budget.probe
     what, scored = _PROBE_TEXT[target]
-    lines = [f"### Frozen probe: {what} from the frozen LiDAR encoder", "",
-             f"The detector's LiDAR encoder, frozen; its BEV features standardised per channel (training-set "
+    encoder, described = _PROBE_ENCODER[target]
+    lines = [f"### Frozen probe: {what} from the frozen {encoder} encoder", "",
+             f"{described} standardised per channel (training-set "
              f"statistics); a probe trained for {cfg.steps} Adam steps (lr {cfg.lr}) on the "
              f"training keyframes predicts {scored} with "
              f"probability > {cfg.threshold} on the held-out keyframes (training-set IoU in brackets). Seeds are the "
-             "probe's initialisation; the random encoder is the detector's initialisation at seed 0. Feature rank: "
+             "probe's initialisation; the random encoder is the model's initialisation at seed 0. Feature rank: "
              "the effective rank of the raw held-out features (exp of the entropy of their normalised squared "
              "singular values; out of the encoder's channels).", "",
              "| encoder | " + " | ".join(f"{k} probe" for k in PROBES) + " | feature rank | seeds |",
@@ -166,7 +176,7 @@ def _render_probe_target(probes: Sequence, budget: Budget, target: str) -> str:
         rank = next((p.feature_rank for p in probes if p.variant == name), math.nan)
         rank_cell = "—" if math.isnan(rank) else f"{rank:.2f}"
         lines.append(f"| {variant(name).label} | " + " | ".join(cells) + f" | {rank_cell} | {seeds} |")
-    if target == "map":
+    if target != "objects":
         lines += ["", "Held-out IoU (%) per class (mean over probe seeds; — where the held-out keyframes have none "
                   "and the probe predicts none):", "",
                   "| encoder | probe | " + " | ".join(SEG_CLASSES) + " |",
@@ -184,7 +194,8 @@ def _render_probe_target(probes: Sequence, budget: Budget, target: str) -> str:
             ours = {p.seed: p.val_iou for p in probes if p.variant == name and p.probe == k}
             rand = {p.seed: p.val_iou for p in probes if p.variant == "scratch" and p.probe == k}
             diffs = tuple(ours[s] - rand[s] for s in sorted(set(ours) & set(rand)))
-            text = f"{variant(name).label} > random encoder ({k} probe, held-out {'m' if target == 'map' else ''}IoU)"
+            score = "IoU" if target == "objects" else "mIoU"
+            text = f"{variant(name).label} > random encoder ({k} probe, held-out {score})"
             lines.append(f"- {text}: {judge_differences(None, diffs, 'IoU').detail}")
     return "\n".join(lines)
 

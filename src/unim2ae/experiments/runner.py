@@ -28,7 +28,7 @@ from pathlib import Path
 
 from unim2ae.experiments.budgets import Budget
 from unim2ae.experiments.tables import TABLES, Table
-from unim2ae.experiments.tasks import TASKS, Segmentation, Source
+from unim2ae.experiments.tasks import TASKS, Segmentation, Source, variant_parts
 from unim2ae.experiments.variants import variant
 from unim2ae.train.checkpoint import latest_checkpoint
 from unim2ae.train.logging import read_metrics
@@ -74,9 +74,10 @@ class PretrainJob:
 
 @dataclass(frozen=True)
 class ProbeJob:
-    """The frozen probe (:mod:`.probe`) of variant ``variant``'s LiDAR encoder, ``seeds`` probe seeds: its first
-    pre-training's export, or a random encoder for ``scratch``; ``target`` (:data:`.probe.TARGETS`) what it
-    predicts (``objects``: ``probe/<variant>.json``; ``map``: ``probe/map/<variant>.json``)."""
+    """The frozen probe (:mod:`.probe`) of variant ``variant``'s LiDAR encoder (camera encoder for ``camera_map``,
+    :mod:`.probe_camera`), ``seeds`` probe seeds: its first pre-training's export, or a random encoder for
+    ``scratch``; ``target`` (:data:`.probe.TARGETS`) what it predicts (``objects``: ``probe/<variant>.json``;
+    ``map`` / ``camera_map``: ``probe/<target>/<variant>.json``)."""
 
     variant: str
     seeds: int = 1
@@ -112,13 +113,16 @@ class Plan:
     def probe_jobs(self, budget: Budget, seeds: int) -> tuple[ProbeJob, ...]:
         """The frozen probes of ``budget`` (none without its probe protocol, or when it writes commands): the
         random encoder and each pre-training with a LiDAR encoder, predicting objects, and, when the plan has a
-        segmentation run, the same encoders predicting the map layers."""
+        segmentation run, the same encoders predicting the map layers and the random camera encoder and each
+        pre-training with a camera encoder predicting them from the ground under each cell (``camera_map``)."""
         if budget.probe is None or not budget.in_process:
             return ()
-        names = ("scratch", *(v for v in self.pretrain if variant(v).has_lidar))
-        targets = ("objects", "map") if any(isinstance(TASKS[j.task], Segmentation) for j in self.finetune) \
-            else ("objects",)
-        return tuple(ProbeJob(name, seeds, target) for target in targets for name in names)
+        lidar = ("scratch", *(v for v in self.pretrain if variant(v).has_lidar))
+        if not any(isinstance(TASKS[j.task], Segmentation) for j in self.finetune):
+            return tuple(ProbeJob(name, seeds) for name in lidar)
+        camera = ("scratch", *(v for v in self.pretrain if "camera" in variant_parts(variant(v))))
+        return tuple(ProbeJob(name, seeds, target) for target, names in
+                     (("objects", lidar), ("map", lidar), ("camera_map", camera)) for name in names)
 
 
 def stage1_job(job: FinetuneJob) -> FinetuneJob | None:
@@ -355,20 +359,48 @@ class Reproduction:
         overrides = [f"--{o}" for o in b.finetune_overrides if o.startswith("model.")]
         cfg = resolve(b.base_preset, DataSource(self.train.root, self.train.version, self.train.split),
                       modalities="lidar", overrides=overrides)
-        detector = build_model(cfg)  # seeded by train.seed: the same random encoder for every scratch probe
-        if export is not None:
-            load_pretrained(detector, export)
-        val_cfg = dataclasses.replace(cfg, source=DataSource(self.val.root, self.val.version, self.val.split))
+        val_source = DataSource(self.val.root, self.val.version, self.val.split)
         self.log(f"reproduce: frozen probe of {name} ({'export ' + str(export) if export else 'random encoder'}), "
                  f"predicting {target}")
         truths = None
-        if target == "map":
-            grid = probe.raster_grid(detector.grid)
+        if target != "objects":
+            grid = probe.raster_grid(cfg.model.lidar.grid)
             truths = tuple(MapGroundTruth(s.root, s.version, grid=grid) for s in (self.train, self.val))
-        results = probe.run_probes(detector, build_dataset(cfg, train=False), build_dataset(val_cfg, train=False),
-                                   name, seeds, b.probe, truths)
+        if target == "camera_map":
+            results = self._camera_probe(name, export, seeds, cfg.model.lidar.grid, truths, val_source)
+        else:
+            detector = build_model(cfg)  # seeded by train.seed: the same random encoder for every scratch probe
+            if export is not None:
+                load_pretrained(detector, export)
+            val_cfg = dataclasses.replace(cfg, source=val_source)
+            results = probe.run_probes(detector, build_dataset(cfg, train=False), build_dataset(val_cfg, train=False),
+                                       name, seeds, b.probe, truths)
         probe.write_results(path, results, str(export) if export else "random init")
         return results
+
+    def _camera_probe(self, name: str, export, seeds: int, grid, truths, val_source):
+        """The camera map probe (:mod:`.probe_camera`): the camera-only segmentation model's Swin (the export's, or
+        its initialisation at seed 0), read on the ground under each cell of the LiDAR ``grid``."""
+        from unim2ae.downstream.init import CAMERA_PREFIXES, load_pretrained
+        from unim2ae.downstream.run_config import build_segmentation_dataset, build_segmenter, resolve_segmentation
+        from unim2ae.experiments import probe, probe_camera
+        from unim2ae.train.run_config import DataSource, open_index, source_width
+
+        task = TASKS["segmentation_camera"]
+        overrides = [f"--{o}" for o in self.budget.finetune_overrides
+                     if o.startswith("model.") and task.keeps_override(o)]
+        source = DataSource(self.train.root, self.train.version, self.train.split)
+        cfg = resolve_segmentation(self.budget.base_preset, source, modalities="camera",
+                                   source_width=source_width(open_index(source)), overrides=overrides)
+        segmenter = build_segmenter(cfg)  # seeded by train.seed
+        if export is not None:
+            load_pretrained(segmenter, export, CAMERA_PREFIXES)
+        val_cfg = dataclasses.replace(cfg, source=val_source)
+        tr_x, tr_y = probe_camera.camera_features(segmenter, build_segmentation_dataset(cfg, train=False), grid,
+                                                  truths[0])
+        va_x, va_y = probe_camera.camera_features(segmenter, build_segmentation_dataset(val_cfg, train=False), grid,
+                                                  truths[1])
+        return probe.fit_and_score(tr_x, tr_y, va_x, va_y, name, seeds, self.budget.probe, "camera_map")
 
     # -- the whole plan
     def ensure_pretrains(self, plan: Plan) -> None:

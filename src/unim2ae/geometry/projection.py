@@ -39,3 +39,23 @@ def in_image(uv: torch.Tensor, front: torch.Tensor, width: int, height: int) -> 
     """Mask of projections with positive depth inside ``[0, W) x [0, H)``. ``(..., P)`` bool."""
     u, v = uv[..., 0], uv[..., 1]
     return front & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+
+
+@fp32
+def ground_plane_points(xy: torch.Tensor, ego_from_lidar: torch.Tensor) -> torch.Tensor:
+    """The points of the ground plane (``z = 0`` of the ego frame) below / above ``xy`` in the LiDAR frame.
+
+    Args:
+        xy: ``(..., 2)`` x, y in the (augmented) LiDAR frame.
+        ego_from_lidar: ``(4, 4)`` maps (augmented) LiDAR points to the ego frame (``lidar2ego @ inv(lidar_aug)``).
+    Runs in fp32 even under autocast (float64 inputs stay float64).
+
+    Returns:
+        ``(..., 3)``: ``xy`` with the z that puts each point on the ground.
+    """
+    m = ego_from_lidar.to(device=xy.device, dtype=torch.float64 if xy.dtype == torch.float64 else torch.float32)
+    if abs(float(m[2, 2])) < 1e-6:
+        raise ValueError("ground_plane_points: the LiDAR z axis lies in the ground plane (ego_from_lidar[2, 2] = 0)")
+    xy = xy.to(m.dtype)
+    z = -(m[2, 3] + m[2, 0] * xy[..., 0] + m[2, 1] * xy[..., 1]) / m[2, 2]
+    return torch.cat([xy, z.unsqueeze(-1)], dim=-1)
