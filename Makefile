@@ -2,6 +2,8 @@
 # GPU users: make test TORCH_SPEC="torch==2.5.1 --index-url https://download.pytorch.org/whl/cu124"
 PYTHON ?= python3
 TORCH_SPEC ?= torch==2.13.0
+# test worker processes (pytest-xdist; one torch thread each, whole test files per worker); 0 = in this process
+TEST_JOBS ?= 2
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
@@ -19,7 +21,7 @@ $(STAMP): $(PY) pyproject.toml
 install: $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest tests
+	$(PY) -m pytest tests $(if $(filter 0,$(TEST_JOBS)),,-n $(TEST_JOBS) --dist loadfile)
 
 demo: $(STAMP)
 	$(PY) -m unim2ae demo
