@@ -70,8 +70,14 @@ def half_in_fp32(x: torch.Tensor) -> torch.dtype | None:
     return dtype
 
 
-def _fp32(t: torch.Tensor | None) -> torch.Tensor | None:
-    return None if t is None else t.float()
+def _run(module, x: torch.Tensor) -> torch.Tensor:
+    """``module._conv(x, weight, bias)``, in fp32 with autocast off (output cast back) where :func:`half_in_fp32`."""
+    half = half_in_fp32(x)
+    if half is None:
+        return module._conv(x, module.weight, module.bias)
+    bias = None if module.bias is None else module.bias.float()
+    with torch.autocast("cpu", enabled=False):
+        return module._conv(x.float(), module.weight.float(), bias).to(half)
 
 
 def _zxy(t: tuple[int, int, int]) -> tuple[int, int, int]:
@@ -91,11 +97,7 @@ class VolumeConv3d(nn.Conv3d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() != 5:
             raise ValueError(f"VolumeConv3d: expected [B, C, X, Y, Z], got {tuple(x.shape)}")
-        half = half_in_fp32(x)
-        if half is not None:
-            with torch.autocast("cpu", enabled=False):
-                return self._conv(x.float(), self.weight.float(), _fp32(self.bias)).to(half)
-        return self._conv(x, self.weight, self.bias)
+        return _run(self, x)
 
     def _conv(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
         if self.in_channels < Z_FIRST_MIN_CHANNELS or not z_first(x):
@@ -119,11 +121,7 @@ class VolumeConvTranspose3d(nn.ConvTranspose3d):
             raise ValueError(f"VolumeConvTranspose3d: expected [B, C, X, Y, Z], got {tuple(x.shape)}")
         if output_size is not None:
             raise ValueError("VolumeConvTranspose3d: output_size is not supported; set output_padding")
-        half = half_in_fp32(x)
-        if half is not None:
-            with torch.autocast("cpu", enabled=False):
-                return self._conv(x.float(), self.weight.float(), _fp32(self.bias)).to(half)
-        return self._conv(x, self.weight, self.bias)
+        return _run(self, x)
 
     def _conv(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
         if not z_first(x):
