@@ -198,3 +198,14 @@ def test_map_probe_raster_puts_a_known_polygon_at_its_x_major_lidar_cells(tmp_pa
     y = -25.6 + 0.4 * iy
     assert 9.5 <= x.min() and x.max() <= 14.5 and -20.6 <= y.min() and y.max() <= -18.4  # x 10..14, y -20.1..-18.9
     assert len(set(ix)) >= 9 and len(set(iy)) <= 4  # long along axis 0 = x, short along axis 1 = y
+
+
+def test_map_probe_refuses_rasters_of_another_grid():
+    from types import SimpleNamespace
+
+    from unim2ae.data.segmentation.rasters import MapGrid
+    from unim2ae.experiments.probe import encoder_features
+
+    truth = SimpleNamespace(grid=MapGrid((-4.0, 4.0), (-4.0, 4.0), 0.5))  # 16 x 16 cells, GRID has 32 x 32
+    with pytest.raises(ValueError, match=r"map probe: the rasters' grid \(16, 16\).*raster_grid"):
+        encoder_features(SimpleNamespace(grid=GRID), [], truth)

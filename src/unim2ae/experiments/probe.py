@@ -100,6 +100,18 @@ def make_probe(kind: str, channels: int, hidden: int, outputs: int = 1) -> nn.Mo
     raise ValueError(f"unknown probe {kind!r}; known: {PROBES}")
 
 
+def check_raster_grid(map_truth, grid: VoxelGrid, who: str) -> None:
+    """Refuse rasters (``map_truth.grid``) whose cells are not ``grid``'s BEV cells (see :func:`raster_grid`)."""
+    if tuple(map_truth.grid.shape) != tuple(grid.grid_size[:2]):
+        raise ValueError(f"{who}: the rasters' grid {map_truth.grid.shape} is not the LiDAR BEV grid "
+                         f"{tuple(grid.grid_size[:2])}; use probe.raster_grid(grid)")
+
+
+def map_target(map_truth, keyframe, lidar_aug: torch.Tensor) -> torch.Tensor:
+    """``[6, X, Y]`` bool: the map rasters of ``keyframe`` under ``lidar_aug (4, 4)`` (``SEG_CLASSES`` order)."""
+    return torch.from_numpy(map_truth.masks(keyframe, lidar_aug.double().numpy()).copy())
+
+
 @torch.no_grad()
 def encoder_features(detector, dataset, map_truth=None) -> tuple[torch.Tensor, torch.Tensor]:
     """The frozen LiDAR BEV map and the target of every keyframe of ``dataset``.
@@ -113,9 +125,8 @@ def encoder_features(detector, dataset, map_truth=None) -> tuple[torch.Tensor, t
     """
     from unim2ae.data.batch import collate
 
-    if map_truth is not None and tuple(map_truth.grid.shape) != tuple(detector.grid.grid_size[:2]):
-        raise ValueError(f"map probe: the rasters' grid {map_truth.grid.shape} is not the LiDAR BEV grid "
-                         f"{tuple(detector.grid.grid_size[:2])}; use probe.raster_grid(detector.grid)")
+    if map_truth is not None:
+        check_raster_grid(map_truth, detector.grid, "map probe")
     detector.eval()
     feats, targets = [], []
     for i in range(len(dataset)):
@@ -124,8 +135,7 @@ def encoder_features(detector, dataset, map_truth=None) -> tuple[torch.Tensor, t
         if map_truth is None:
             targets.append(box_occupancy(batch.boxes[0], detector.grid))
         else:
-            masks = map_truth.masks(dataset.keyframes[i], batch.lidar_aug[0].double().numpy())
-            targets.append(torch.from_numpy(masks.copy()))
+            targets.append(map_target(map_truth, dataset.keyframes[i], batch.lidar_aug[0]))
     return torch.stack(feats), torch.stack(targets)
 
 

@@ -77,10 +77,9 @@ def camera_features(segmenter, dataset, grid: VoxelGrid, map_truth) -> tuple[tor
     Returns ``(feats [N, C, X, Y] fp32, targets [N, 6, X, Y] bool)``, keyframes ``N``, x-major on ``grid``.
     """
     from unim2ae.data.batch import collate
+    from unim2ae.experiments.probe import check_raster_grid, map_target
 
-    if tuple(map_truth.grid.shape) != tuple(grid.grid_size[:2]):
-        raise ValueError(f"camera map probe: the rasters' grid {map_truth.grid.shape} is not the BEV grid "
-                         f"{tuple(grid.grid_size[:2])}; use probe.raster_grid(grid)")
+    check_raster_grid(map_truth, grid, "camera map probe")
     segmenter.eval()
     feats, targets = [], []
     for i in range(len(dataset)):
@@ -93,5 +92,5 @@ def camera_features(segmenter, dataset, grid: VoxelGrid, map_truth) -> tuple[tor
         lidar_aug = batch.lidar_aug[0].double()
         ego_from_lidar = torch.tensor(keyframe.lidar2ego, dtype=torch.float64) @ torch.linalg.inv(lidar_aug)
         feats.append(ground_features(maps, batch.lidar2img[0], ego_from_lidar, grid, (int(W), int(H))))
-        targets.append(torch.from_numpy(map_truth.masks(keyframe, lidar_aug.numpy()).copy()))
+        targets.append(map_target(map_truth, keyframe, lidar_aug))
     return torch.stack(feats), torch.stack(targets)
