@@ -1,5 +1,6 @@
 """The data of a reproduction: a pre-training world of more scenes begins with the fine-tuning scenes, the
-pre-trainings read it and the fine-tunings do not, and a folder records the changed budget."""
+pre-trainings read it and the fine-tunings do not, a world with raised walkways is written and checked, and a
+folder records the changed budget."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ import shutil
 
 import pytest
 
-from unim2ae.experiments.budgets import BUDGETS, with_pretraining
+from unim2ae.data.synthetic.writer import generator_record
+from unim2ae.experiments.budgets import BUDGETS, with_pretraining, with_walkway_height
 from unim2ae.experiments.pipeline import reproduce
 from unim2ae.experiments.runner import FinetuneJob, ReproduceError, Reproduction, check_budget_folder
 from unim2ae.experiments.world import pretrain_source, scene_tokens, sources
@@ -80,3 +82,29 @@ def test_a_folder_recorded_before_a_budget_field_existed_still_matches(tmp_path)
     check_budget_folder(tmp_path, smoke)
     with pytest.raises(ReproduceError, match="another --out"):
         check_budget_folder(tmp_path, with_pretraining(smoke, scenes=3))
+
+
+def test_a_world_with_raised_walkways_is_written_recorded_and_checked(out, tmp_path):
+    raised = tmp_path / "raised"
+    reproduce("smoke", raised, only=("detection",), walkway_height=0.15, report_only=True, log=lambda _: None)
+    for part in ("train", "val"):
+        assert generator_record(raised / "data" / part)["walkway_height"] == 0.15
+    assert json.loads((raised / "budget.json").read_text())["world"]["walkway_height"] == 0.15
+    assert "walkways raised 0.15 m above the road" in (raised / "report.md").read_text()
+    assert (raised / "commands.sh").read_text().splitlines()[-1].endswith("--only detection --walkway-height 0.15")
+    flat_train = out / "data" / "train"
+    assert generator_record(flat_train)["walkway_height"] == 0.0
+    # the same scenes, only the ground differs: so do the sweeps
+    sweep = sorted((flat_train / "samples" / "LIDAR_TOP").iterdir())[0].name
+    assert (raised / "data" / "train" / "samples" / "LIDAR_TOP" / sweep).read_bytes() != (
+        flat_train / "samples" / "LIDAR_TOP" / sweep).read_bytes()
+    budget = with_walkway_height(BUDGETS["smoke"], 0.15)
+    with pytest.raises(ValueError, match="walkways raised 0.0 m, this budget 0.15 m"):
+        sources(budget, tmp_path / "x", str(out / "data"), log=lambda _: None)  # a flat world as --data
+    with pytest.raises(ValueError, match="walkways raised 0.15 m, this budget 0.0 m"):
+        sources(BUDGETS["smoke"], tmp_path / "x", str(raised / "data"), log=lambda _: None)
+    with pytest.raises(ReproduceError, match="another --out"):
+        reproduce("smoke", raised, only=("detection",), report_only=True, log=lambda _: None)
+    with pytest.raises(ValueError, match="needs a synthetic world"):
+        with_walkway_height(BUDGETS["full"], 0.15)
+    assert with_walkway_height(BUDGETS["smoke"], None) is BUDGETS["smoke"]

@@ -18,6 +18,13 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument("--azimuth-steps", type=int, default=None, help="LiDAR azimuth steps per sweep (default 1084)")
     parser.add_argument(
+        "--walkway-height",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="raise the walkways M metres above the road (default 0: one flat ground, the map only painted)",
+    )
+    parser.add_argument(
         "--overwrite", action="store_true", help="replace a dataset already in OUT (its tables, samples, sweeps, maps)"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -33,7 +40,8 @@ def run(args) -> int:
         camera = CameraConfig() if args.image_size is None else CameraConfig(image_size=tuple(args.image_size))
         lidar = LidarConfig() if args.azimuth_steps is None else LidarConfig(azimuth_steps=args.azimuth_steps)
         cfg = SyntheticConfig(
-            scenes=args.scenes, samples_per_scene=args.samples_per_scene, seed=args.seed, camera=camera, lidar=lidar
+            scenes=args.scenes, samples_per_scene=args.samples_per_scene, seed=args.seed, camera=camera, lidar=lidar,
+            walkway_height=args.walkway_height,
         )
     except ValueError as e:
         print(f"make-demo-data: bad option: {e}")

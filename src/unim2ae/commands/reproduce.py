@@ -1,5 +1,5 @@
 """``unim2ae reproduce --budget smoke|cpu|full --out DIR [--data D] [--only TABLE ...] [--seeds N]
-[--pretrain-seeds N] [--pretrain-steps N] [--pretrain-scenes N] [--jobs N]``.
+[--pretrain-seeds N] [--pretrain-steps N] [--pretrain-scenes N] [--walkway-height M] [--jobs N]``.
 
 The paper's tables as one command (docs/reproduce.md): every pre-training variant and fine-tuning run is an
 ordinary run directory under DIR, skipped when complete and resumed when not; DIR/results.csv and DIR/report.md
@@ -36,6 +36,9 @@ def add_arguments(parser) -> None:
                         help="smoke/cpu: pre-train on this many synthetic scenes of the train world's seed, the "
                         "fine-tuning scenes first and unlabelled ones after (written beside train/; a changed "
                         "budget: OUT must be a folder of its own)")
+    parser.add_argument("--walkway-height", type=float, default=None, metavar="M",
+                        help="smoke/cpu: a synthetic world whose walkways are raised M metres above the road (a map "
+                        "with geometry, not only paint; a changed budget: OUT and --data must be folders of its own)")
     parser.add_argument("--jobs", type=int, default=1,
                         help="runs side by side in this many processes, the torch threads shared among them, each "
                         "started once the runs it needs are complete (smoke/cpu; default 1: one after another)")
@@ -53,7 +56,8 @@ def run(args) -> int:
     try:
         outcome = reproduce(args.budget, args.out, data=args.data, only=args.only or (), seeds=args.seeds,
                             pretrain_seeds=args.pretrain_seeds, pretrain_steps=args.pretrain_steps,
-                            pretrain_scenes=args.pretrain_scenes, report_only=args.report_only, jobs=args.jobs)
+                            pretrain_scenes=args.pretrain_scenes, walkway_height=args.walkway_height,
+                            report_only=args.report_only, jobs=args.jobs)
     except (ValueError, FileNotFoundError) as e:
         if isinstance(e, ConfigError):
             raise

@@ -41,6 +41,8 @@ class World:
     ``pretrain_scenes`` (``0``: the train scenes): the pre-training reads a larger dataroot of the train seed whose
     first ``train_scenes`` scenes are the fine-tuning scenes and the rest are unlabelled for the downstream runs
     (a scene depends on its seed and index only), as the paper pre-trains on far more keyframes than 20 % labels.
+    ``walkway_height`` (m, ``0``: one flat ground on which the map is only painted): every dataroot of the world has
+    its walkways raised that high above the road (``make-demo-data --walkway-height``), a map with geometry.
     """
 
     train_scenes: int
@@ -51,8 +53,11 @@ class World:
     image_size: tuple[int, int] = (352, 198)
     azimuth_steps: int = 256
     pretrain_scenes: int = 0
+    walkway_height: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.walkway_height < 1.0:
+            raise ValueError(f"a synthetic world's walkway height must be in [0, 1) m, got {self.walkway_height}")
         if self.pretrain_scenes and self.pretrain_scenes < self.train_scenes:
             raise ValueError(f"a synthetic world's pre-training scenes ({self.pretrain_scenes}) must include its "
                              f"{self.train_scenes} train scenes")
@@ -173,3 +178,13 @@ def with_pretraining(b: Budget, steps: int | None = None, scenes: int | None = N
                              f"{b.name!r} (they are its first scenes), got {scenes}")
         b = replace(b, world=replace(b.world, pretrain_scenes=0 if scenes == b.world.train_scenes else int(scenes)))
     return b
+
+
+def with_walkway_height(b: Budget, height: float | None) -> Budget:
+    """``b`` whose synthetic world has its walkways raised ``height`` m (``unim2ae reproduce --walkway-height``;
+    ``None`` keeps the budget's flat world); the folder of such a reproduction records the changed budget."""
+    if height is None:
+        return b
+    if b.world is None:
+        raise ValueError(f"--walkway-height needs a synthetic world; budget {b.name!r} reads nuScenes")
+    return replace(b, world=replace(b.world, walkway_height=float(height)))

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from unim2ae.experiments.budgets import budget as get_budget
-from unim2ae.experiments.budgets import with_pretraining
+from unim2ae.experiments.budgets import with_pretraining, with_walkway_height
 from unim2ae.experiments.report import write_report, write_results
 from unim2ae.experiments.runner import ReproduceError, Reproduction, check_budget_folder, make_plan, training_records
 from unim2ae.experiments.tables import table as get_table
@@ -27,7 +27,8 @@ class Outcome:
 
 def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, only: Sequence[str] = (),
               seeds: int | None = None, pretrain_seeds: int = 1, pretrain_steps: int | None = None,
-              pretrain_scenes: int | None = None, report_only: bool = False, jobs: int = 1,
+              pretrain_scenes: int | None = None, walkway_height: float | None = None, report_only: bool = False,
+              jobs: int = 1,
               log: Callable[[str], None] = print) -> Outcome:
     """Run (or, for ``full``, write the commands of) every run the chosen tables need, then report.
 
@@ -35,12 +36,14 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
     listing the incomplete ones (a look at a reproduction still in progress, or one stopped early).
     ``pretrain_seeds``: pre-trainings per variant (:func:`.runner.make_plan`); the frozen probe reads the first.
     ``pretrain_steps`` / ``pretrain_scenes``: the budget's pre-training made longer or given unlabelled synthetic
-    scenes (:func:`.budgets.with_pretraining`); ``OUT`` records the changed budget, so it needs its own folder.
+    scenes (:func:`.budgets.with_pretraining`), and ``walkway_height`` a synthetic world whose walkways are raised
+    (:func:`.budgets.with_walkway_height`); ``OUT`` records the changed budget, so it needs its own folder.
     ``jobs``: runs side by side in that many processes (:mod:`.parallel`), the torch threads of this process shared
     among them, each run started once the runs it needs are complete (a fine-tuning its pre-training, a fusion run
     its stage 1, the frozen probe of a pre-trained encoder its pre-training)."""
     start = time.perf_counter()
-    budget = with_pretraining(get_budget(budget_name), pretrain_steps, pretrain_scenes)
+    budget = with_walkway_height(with_pretraining(get_budget(budget_name), pretrain_steps, pretrain_scenes),
+                                 walkway_height)
     out = Path(out)
     tables = tuple(only) or budget.default_tables
     for name in tables:
@@ -89,7 +92,8 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
                  + (f" --seeds {seeds}" if seeds != budget.seeds else "")
                  + (f" --pretrain-seeds {pretrain_seeds}" if pretrain_seeds != 1 else "")
                  + (f" --pretrain-steps {pretrain_steps}" if pretrain_steps is not None else "")
-                 + (f" --pretrain-scenes {pretrain_scenes}" if pretrain_scenes is not None else ""))
+                 + (f" --pretrain-scenes {pretrain_scenes}" if pretrain_scenes is not None else "")
+                 + (f" --walkway-height {walkway_height}" if walkway_height is not None else ""))
         pending += [f"# not complete: {m}" for m in rep.missing] + [again]
     if pending:
         (out / "commands.sh").write_text("#!/bin/sh\nset -e\n" + "\n".join(pending) + "\n")
@@ -107,6 +111,8 @@ def reproduce(budget_name: str, out: str | Path, *, data: str | None = None, onl
                           and (rep.finetune_dir(j) / "metrics.jsonl").is_file()}
     data_text = (f"synthetic world: train {train.root}, held-out val {val.root} ({len(val.scenes)} scenes)"
                  if budget.world else f"nuScenes {train.root} ({train.version}): {train.split} -> {val.split}")
+    if budget.world and budget.world.walkway_height:
+        data_text += f"; walkways raised {budget.world.walkway_height} m above the road"
     if pretrain_data is not train:
         data_text += (f"; pre-training on {pretrain_data.root} ({budget.world.pretrain_scenes} scenes: the "
                       f"{budget.world.train_scenes} train scenes and "

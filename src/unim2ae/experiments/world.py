@@ -28,12 +28,23 @@ def _write_part(root: Path, world: World, part: str, scenes: int, seed: int, log
 
     if (root / SYNTHETIC_VERSION / "scene.json").is_file():
         return
+    raised = f", walkways raised {world.walkway_height} m" if world.walkway_height else ""
     log(f"reproduce: writing the synthetic {part} world ({scenes} scenes x {world.samples_per_scene}, "
-        f"seed {seed}) to {root}")
+        f"seed {seed}{raised}) to {root}")
     cfg = SyntheticConfig(scenes=scenes, samples_per_scene=world.samples_per_scene, seed=seed,
                           camera=CameraConfig(image_size=tuple(world.image_size)),
-                          lidar=LidarConfig(azimuth_steps=world.azimuth_steps))
+                          lidar=LidarConfig(azimuth_steps=world.azimuth_steps), walkway_height=world.walkway_height)
     write_dataset(root, cfg, progress=None, overwrite=False)
+
+
+def check_walkway_height(root: Path, world: World) -> None:
+    """Refuse a dataroot whose walkways are not raised as ``world``'s (its ``synthetic.json``; none: flat)."""
+    from unim2ae.data.synthetic.writer import GENERATOR_FILE, generator_record
+
+    have = float(generator_record(root).get("walkway_height", 0.0))
+    if abs(have - world.walkway_height) > 1e-9:
+        raise ValueError(f"{Path(root) / GENERATOR_FILE}: the world there has walkways raised {have} m, this budget "
+                         f"{world.walkway_height} m (another --walkway-height: give it its own --data or --out)")
 
 
 def write_world(out: Path, world: World, log=print) -> None:
@@ -56,6 +67,7 @@ def pretrain_source(budget: Budget, out: Path, data: str | None, train: Source, 
     root = (Path(data) if data else out / "data") / f"pretrain_{world.pretrain_scenes}"
     what = f"pre-training ({world.train_scenes} train + {world.pretrain_scenes - world.train_scenes} unlabelled)"
     _write_part(root, world, what, world.pretrain_scenes, world.train_seed, log)
+    check_walkway_height(root, world)
     first, mine = scene_tokens(root)[:world.train_scenes], scene_tokens(train.root)
     if first != mine:
         raise ValueError(f"{root}: its first {world.train_scenes} scenes are not the train scenes of {train.root} "
@@ -78,5 +90,6 @@ def sources(budget: Budget, out: Path, data: str | None, log=print) -> tuple[Sou
         if not (root / part / SYNTHETIC_VERSION).is_dir():
             raise ValueError(f"{root}: expected {part}/{SYNTHETIC_VERSION} (a synthetic world as `unim2ae reproduce` "
                              "writes it under OUT/data)")
+        check_walkway_height(root / part, budget.world)
     return (Source(str(root / "train"), SYNTHETIC_VERSION),
             Source(str(root / "val"), SYNTHETIC_VERSION, scenes=scene_names(root / "val")))

@@ -143,7 +143,7 @@ def render(
     dirs, depth_scale = camera_rays(intrinsics, image_size)
     prims = world.primitives_at(t)
     rects = camera_rects(prims, cam2global, intrinsics, image_size, far)
-    hits = cast(dirs, (h, w), rects, cam2global, prims, far)
+    hits = cast(dirs, (h, w), rects, cam2global, prims, far, ground=world.surface())
     cyl_half = np.stack([prims.cyl_radius, prims.cyl_radius, 0.5 * (prims.cyl_z[:, 1] - prims.cyl_z[:, 0])], 1)
     prims_half = np.concatenate([prims.box_half, cyl_half.reshape(-1, 3)]).astype(np.float32)
     rgb = _shade(world, hits, np.asarray(cam2global[:3, 3], dtype=np.float64), prims_half, world.shadow_polygons(prims))

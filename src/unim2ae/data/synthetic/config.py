@@ -65,12 +65,15 @@ class SyntheticConfig:
     keyframe_hz: float = 2.0
     lidar_hz: float = 20.0
     version: str = "v1.0-mini"
+    walkway_height: float = 0.0  # m: 0 = one flat ground; > 0 raises the walkways into slabs above the road
     lidar: LidarConfig = field(default_factory=LidarConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
 
     def __post_init__(self):
         if self.scenes < 1 or self.samples_per_scene < 1:
             raise ValueError("need at least one scene and one sample per scene")
+        if not 0.0 <= self.walkway_height < 1.0:
+            raise ValueError(f"walkway_height must be in [0, 1) m, got {self.walkway_height}")
         ratio = self.lidar_hz / self.keyframe_hz
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ValueError(f"lidar_hz / keyframe_hz must be a positive integer, got {ratio}")

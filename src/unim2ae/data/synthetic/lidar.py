@@ -89,7 +89,8 @@ def scan(world: World, sensor2global: np.ndarray, t: float, cfg: LidarConfig, rn
     dirs_s = lidar_rays(cfg)
     prims = world.primitives_at(t)
     rects = lidar_rects(prims, sensor2global, cfg)
-    hits = cast(dirs_s, (cfg.beams, cfg.azimuth_steps), rects, sensor2global, prims, cfg.max_range, wrap_cols=True)
+    hits = cast(dirs_s, (cfg.beams, cfg.azimuth_steps), rects, sensor2global, prims, cfg.max_range, wrap_cols=True,
+                ground=world.surface())
     n = dirs_s.shape[0]
     beams, steps = cfg.beams, cfg.azimuth_steps
     # firing order: azimuth step major, beams within a step

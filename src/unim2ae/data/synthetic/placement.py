@@ -102,7 +102,8 @@ def build_world(cfg: SyntheticConfig, index: int) -> World:
     placer.pedestrians()
     placer.cycles()
     placer.ensure_all_classes()
-    return World(index, location_of_scene(index), layout, scene_map, ground, palette, statics.build(), objects, bounds)
+    return World(index, location_of_scene(index), layout, scene_map, ground, palette, statics.build(), objects, bounds,
+                 walkway_height=cfg.walkway_height)
 
 
 def _ego_pose(layout: Layout, t):

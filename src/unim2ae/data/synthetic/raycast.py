@@ -1,4 +1,4 @@
-"""Vectorised ray casting against the world's primitives: a ground plane, yaw boxes, vertical cylinders.
+"""Vectorised ray casting against the world's primitives: the ground, yaw boxes, vertical cylinders.
 
 All rays of one sensor frame share one origin, so casting is done in a world-aligned frame centred on
 that origin (float32 stays exact to micrometres at hundreds of metres from the global origin).
@@ -7,11 +7,15 @@ camera projects the primitive's corners, clipped at the near plane; the LiDAR bo
 elevation); only those (ray, primitive) pairs get the exact test. Cost follows the rays a primitive
 covers, not rays x primitives.
 
+The ground is the plane z = 0, or (:class:`RaisedGround`) that plane with flat slabs of one height over the
+cells a mask marks (raised walkways), found by marching each ray between the slabs' top and the plane.
+
 Primitive index convention: boxes are ``0..B-1``, cylinders ``B..B+C-1``; ``GROUND = -1``, ``MISS = -2``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,6 +102,87 @@ def clip_edges_near(pc: np.ndarray, near: float) -> tuple[np.ndarray, np.ndarray
 
 
 @dataclass(frozen=True)
+class RaisedGround:
+    """The plane z = 0 with slabs ``height`` m high over the global ``(x, y)`` where ``raised(x, y)`` is true.
+
+    ``raised`` maps arrays ``x, y (K,)`` to a bool ``(K,)`` mask; ``step`` (m) is the horizontal spacing at which
+    a ray is sampled between the slabs' top and the plane (the mask's resolution: no slab narrower is skipped),
+    at most ``max_samples`` per ray (a coarser step beyond: only far, grazing camera rays reach it).
+    """
+
+    height: float
+    raised: Callable[[np.ndarray, np.ndarray], np.ndarray]
+    step: float
+    max_samples: int = 256
+    refine: int = 10  # bisection steps on a slab's side: step / 2**refine
+
+    def __post_init__(self):
+        if not self.height > 0 or not self.step > 0 or self.max_samples < 1:
+            raise ValueError(f"a raised ground needs height > 0, step > 0 and max_samples >= 1, got {self}")
+
+
+def raised_ground_hits(origin: np.ndarray, dirs: np.ndarray, ground: RaisedGround) -> tuple[np.ndarray, np.ndarray]:
+    """Distance ``t (N,)`` (inf: no hit) and normal ``(N, 3)`` of unit rays ``dirs (N, 3)`` from ``origin (3,)``
+    (global frame, float64) on a :class:`RaisedGround`.
+
+    A ray whose point at the slabs' height is raised hits a slab's top (normal +z). Otherwise it is sampled every
+    ``step`` metres (horizontally) down to the plane; at the first raised sample it has entered a slab through its
+    side, the crossing is refined by bisection and the normal is the mask's horizontal gradient there (pointing
+    out of the slab; the ray's reverse where the gradient vanishes). A ray that meets no slab hits the plane.
+    """
+    origin = np.asarray(origin, dtype=np.float64)
+    dirs = np.asarray(dirs, dtype=np.float64)
+    n, h = len(dirs), float(ground.height)
+    if origin[2] <= h:
+        raise ValueError(f"a sensor at z = {origin[2]:.3f} m is not above the raised ground ({h} m)")
+    t_out = np.full(n, np.inf)
+    normal = np.zeros((n, 3))
+    normal[:, 2] = 1.0
+    idx = np.nonzero(dirs[:, 2] < -1e-9)[0]
+    if not len(idx):
+        return t_out, normal
+    d = dirs[idx]
+    t_top, t_base = (h - origin[2]) / d[:, 2], -origin[2] / d[:, 2]
+    horiz = np.hypot(d[:, 0], d[:, 1])
+    intervals = np.clip(np.ceil((t_base - t_top) * horiz / ground.step), 1, ground.max_samples).astype(np.int64)
+    count = intervals + 1  # samples k = 0 (the top plane) .. intervals (the base plane)
+    ray = np.repeat(np.arange(len(idx)), count)
+    k = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)
+    ts = t_top[ray] + (t_base - t_top)[ray] * (k / intervals[ray])
+
+    def up(t, rows):
+        p = origin[:2] + d[rows, :2] * t[:, None]
+        return np.asarray(ground.raised(p[:, 0], p[:, 1]), dtype=bool)
+
+    hit = up(ts, ray)
+    first_ray, at = np.unique(ray[hit], return_index=True)  # the first raised sample of each ray that has one
+    first_k = k[hit][at]
+    t = t_base.copy()
+    t[first_ray[first_k == 0]] = t_top[first_ray[first_k == 0]]
+    side = first_ray[first_k > 0]
+    if len(side):
+        kk = first_k[first_k > 0]
+        lo = t_top[side] + (t_base - t_top)[side] * ((kk - 1) / intervals[side])
+        hi = t_top[side] + (t_base - t_top)[side] * (kk / intervals[side])
+        for _ in range(ground.refine):
+            mid = 0.5 * (lo + hi)
+            inside = up(mid, side)
+            hi, lo = np.where(inside, mid, hi), np.where(inside, lo, mid)
+        t[side] = hi
+        p = origin[:2] + d[side, :2] * hi[:, None]
+        e = 2.0 * ground.step
+        gx = ground.raised(p[:, 0] - e, p[:, 1]).astype(np.float64) - ground.raised(p[:, 0] + e, p[:, 1])
+        gy = ground.raised(p[:, 0], p[:, 1] - e).astype(np.float64) - ground.raised(p[:, 0], p[:, 1] + e)
+        g = np.stack([gx, gy], 1)
+        flat = np.hypot(gx, gy) < 0.5
+        g[flat] = -d[side][flat, :2]
+        g /= np.linalg.norm(g, axis=1, keepdims=True).clip(min=1e-12)
+        normal[idx[side]] = np.concatenate([g, np.zeros((len(side), 1))], 1)
+    t_out[idx] = t
+    return t_out, normal
+
+
+@dataclass(frozen=True)
 class Hits:
     """Nearest hit per ray (world-aligned frame; ``t`` is the distance along the unit ray).
 
@@ -180,6 +265,7 @@ def cast(
     prims: Primitives,
     max_range: float,
     wrap_cols: bool = False,
+    ground: RaisedGround | None = None,
 ) -> Hits:
     """Nearest hit of every ray of a sensor at ``sensor2global (4, 4)`` in the world ``prims``.
 
@@ -187,7 +273,7 @@ def cast(
         dirs (N, 3) float32 unit directions in the sensor frame, ``N = H * W`` row-major for
         ``grid_shape = (H, W)``; rects (P, 4) int64 ``[row0, row1, col0, col1)`` per primitive: the
         only rays that can hit it (a conservative bound the sensor computes; ``col`` wraps modulo W
-        when ``wrap_cols``). Hits beyond ``max_range`` are misses. The ground is the plane z = 0.
+        when ``wrap_cols``). Hits beyond ``max_range`` are misses. The ground is the plane z = 0, or ``ground``.
     """
     h, w = grid_shape
     rot = torch.from_numpy(np.asarray(sensor2global[:3, :3], dtype=np.float32))
@@ -252,14 +338,18 @@ def cast(
             normal[has] = n_pair[bp]
             local[has] = l_pair[bp]
 
-    # the ground plane z = 0
-    oz = float(origin[2])
-    dz = dirs[:, 2]
-    t_g = torch.where(dz < -1e-9, -oz / dz.clamp(max=-1e-9), torch.full_like(dz, np.inf))
+    if ground is None:  # the ground plane z = 0
+        oz = float(origin[2])
+        dz = dirs[:, 2]
+        t_g = torch.where(dz < -1e-9, -oz / dz.clamp(max=-1e-9), torch.full_like(dz, np.inf))
+        n_g = torch.tensor([0.0, 0.0, 1.0]).expand(n, 3)
+    else:
+        t64, n64 = raised_ground_hits(origin, dirs.numpy(), ground)
+        t_g, n_g = torch.from_numpy(t64.astype(np.float32)), torch.from_numpy(n64.astype(np.float32))
     g = t_g < t_best
     t_best = torch.where(g, t_g, t_best)
     prim_best = torch.where(g, torch.full_like(prim_best, GROUND), prim_best)
-    normal[g] = torch.tensor([0.0, 0.0, 1.0])
+    normal[g] = n_g[g]
     local[g] = 0.0
     far = t_best > max_range
     t_best = torch.where(far, torch.full_like(t_best, np.inf), t_best)

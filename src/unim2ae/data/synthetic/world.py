@@ -13,9 +13,9 @@ import numpy as np
 
 from unim2ae.data.synthetic.layout import Layout
 from unim2ae.data.synthetic.maps import SceneMap
-from unim2ae.data.synthetic.materials import GroundRaster, Palette
+from unim2ae.data.synthetic.materials import SIDEWALK, GroundRaster, Palette
 from unim2ae.data.synthetic.objects import BOX_BOTTOM, Part
-from unim2ae.data.synthetic.raycast import Primitives
+from unim2ae.data.synthetic.raycast import Primitives, RaisedGround
 from unim2ae.data.synthetic.shadows import shadow_polygons
 
 NO_BODY = -1
@@ -93,7 +93,11 @@ class StaticStructure:
 
 
 class World:
-    """Everything both sensors see in one scene."""
+    """Everything both sensors see in one scene.
+
+    ``walkway_height`` (m, default 0: one flat ground): the walkways are slabs that high above the road, and the
+    objects standing on one (their pose's ground cell) stand on its top.
+    """
 
     def __init__(
         self,
@@ -106,7 +110,11 @@ class World:
         statics: StaticStructure,
         objects: list[SceneObject],
         bounds: tuple[float, float, float, float],
+        walkway_height: float = 0.0,
     ):
+        if not 0.0 <= walkway_height < 1.0:
+            raise ValueError(f"walkway_height must be in [0, 1) m, got {walkway_height}")
+        self.walkway_height = float(walkway_height)
         self.index = index
         self.location = location
         self.layout = layout
@@ -159,6 +167,24 @@ class World:
         dynamic = np.concatenate([np.arange(n_sb, nb), nb + np.arange(n_sc, prims.num - nb)])
         return self._static_shadows + shadow_polygons(prims, self.palette.sun, dynamic)
 
+    # ---- the ground surface ----------------------------------------------------------------------
+    def ground_z(self, x, y) -> np.ndarray:
+        """Height of the ground surface at global ``(x, y)`` (arrays): ``walkway_height`` on walkways, else 0."""
+        mat = self.ground.lookup(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
+        return np.where(mat == SIDEWALK, self.walkway_height, 0.0)
+
+    def surface(self) -> RaisedGround | None:
+        """The ray caster's ground: ``None`` (the plane z = 0) on a flat world, else the raised walkways."""
+        if not self.walkway_height:
+            return None
+        return RaisedGround(self.walkway_height, lambda x, y: self.ground.lookup(x, y) == SIDEWALK, self.ground.res)
+
+    def _standing(self, poses: np.ndarray) -> np.ndarray:
+        """``(N,)`` height of the ground under each object pose ``(N, 3)`` (zeros on a flat world)."""
+        if not self.walkway_height or not len(poses):
+            return np.zeros(len(poses))
+        return self.ground_z(poses[:, 0], poses[:, 1])
+
     # ---- time queries -------------------------------------------------------------------------
     def ego_pose(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Ego ``(x, y, yaw)`` at times ``t`` (rear-axle origin on the ego lane centre)."""
@@ -177,17 +203,18 @@ class World:
         """Annotation boxes at ``t``: centres ``(N, 3)``, sizes ``(N, 3)`` (l, w, h), yaws ``(N,)``."""
         poses = self.object_poses(t)
         lwh = np.array([o.lwh for o in self.objects], dtype=np.float64).reshape(-1, 3)
-        centres = np.concatenate([poses[:, :2], BOX_BOTTOM + lwh[:, 2:] / 2], 1)
+        centres = np.concatenate([poses[:, :2], BOX_BOTTOM + lwh[:, 2:] / 2 + self._standing(poses)[:, None]], 1)
         return centres, lwh, poses[:, 2]
 
     def primitives_at(self, t: float) -> Primitives:
         poses = self.object_poses(t)
+        lift = self._standing(poses)
         s = self.statics
         pb = poses[self._bpart_obj]
         c, sn = np.cos(pb[:, 2]), np.sin(pb[:, 2])
         bp = self._bpart
         bxy = np.stack([pb[:, 0] + c * bp[:, 0] - sn * bp[:, 1], pb[:, 1] + sn * bp[:, 0] + c * bp[:, 1]], 1)
-        b_center = np.concatenate([bxy, ((bp[:, 2] + bp[:, 3]) / 2)[:, None]], 1)
+        b_center = np.concatenate([bxy, ((bp[:, 2] + bp[:, 3]) / 2 + lift[self._bpart_obj])[:, None]], 1)
         b_half = np.stack([bp[:, 4], bp[:, 5], (bp[:, 3] - bp[:, 2]) / 2], 1)
         pc = poses[self._cpart_obj]
         c2, s2 = np.cos(pc[:, 2]), np.sin(pc[:, 2])
@@ -199,7 +226,7 @@ class World:
             box_yaw=np.concatenate([s.box_yaw, pb[:, 2]]),
             cyl_center=np.concatenate([s.cyl_center, cxy.reshape(-1, 2)]),
             cyl_radius=np.concatenate([s.cyl_radius, cp[:, 4]]),
-            cyl_z=np.concatenate([s.cyl_z, cp[:, 2:4].reshape(-1, 2)]),
+            cyl_z=np.concatenate([s.cyl_z, (cp[:, 2:4] + lift[self._cpart_obj, None]).reshape(-1, 2)]),
         )
 
     def body_of(self, prim: np.ndarray) -> np.ndarray:

@@ -317,6 +317,19 @@ def _single_threaded():
 
 
 OUTPUT_DIRS = ("samples", "sweeps", "maps")
+GENERATOR_FILE = "synthetic.json"  # beside the tables: what wrote the dataroot, with the world's switches
+
+
+def generator_record(root: Path) -> dict:
+    """The ``synthetic.json`` of a dataroot ``write_dataset`` wrote (``{}`` for one without it: an older
+    synthetic dataroot, which is a flat world, or a real one)."""
+    path = Path(root) / GENERATOR_FILE
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from e
 
 
 def write_dataset(
@@ -325,7 +338,8 @@ def write_dataset(
     """Write ``cfg.scenes`` scenes under ``out`` as a nuScenes ``cfg.version`` dataroot.
 
     An existing dataroot (``out/<version>`` present) is refused unless ``overwrite``, which first
-    removes ``out/<version>``, ``out/samples``, ``out/sweeps`` and ``out/maps`` (nothing else).
+    removes ``out/<version>``, ``out/samples``, ``out/sweeps``, ``out/maps`` and ``out/synthetic.json`` (nothing
+    else). ``out/synthetic.json`` records the generator's settings (:func:`generator_record`).
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -336,6 +350,7 @@ def write_dataset(
         for name in (cfg.version, *OUTPUT_DIRS):
             if (out / name).is_dir():
                 shutil.rmtree(out / name)
+        (out / GENERATOR_FILE).unlink(missing_ok=True)
     with _single_threaded():
         return _write_dataset(out, cfg, progress)
 
@@ -353,6 +368,10 @@ def _write_dataset(out: Path, cfg: SyntheticConfig, progress: Callable[[str], No
             progress(f"scene {i} done")
     write_maps(out, cfg.seed, written, tables)
     write_tables(out / cfg.version, tables)
+    record = {"generator": "unim2ae make-demo-data", "version": cfg.version, "seed": cfg.seed, "scenes": cfg.scenes,
+              "samples_per_scene": cfg.samples_per_scene, "walkway_height": cfg.walkway_height,
+              "image_size": list(cfg.camera.image_size), "azimuth_steps": cfg.lidar.azimuth_steps}
+    (out / GENERATOR_FILE).write_text(json.dumps(record, indent=1) + "\n")
     sd = tables["sample_data"]
     return DatasetSummary(
         scenes=cfg.scenes,
