@@ -62,6 +62,24 @@ def test_raised_ground_matches_a_fine_march():
     assert np.isinf(t[0])
 
 
+def test_chunks_and_the_trace_limit_change_nothing_they_should_not(monkeypatch):
+    from unim2ae.data.synthetic import raycast
+
+    rng = np.random.default_rng(5)
+    origin = np.array([0.0, 0.0, 1.5])
+    d = rng.normal(size=(200, 3))
+    d[:, 2] = -np.abs(d[:, 2]) * 0.2
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    ground = RaisedGround(H, _stripes, step=0.02)
+    t, n = raised_ground_hits(origin, d, ground)
+    monkeypatch.setattr(raycast, "_SAMPLES_PER_CHUNK", 64)  # many chunks of a few rays
+    t2, n2 = raised_ground_hits(origin, d, ground)
+    assert np.array_equal(t, t2) and np.array_equal(n, n2)
+    limit = np.where(np.arange(200) % 2 == 0, 1.0, np.inf)  # every other ray has a hit 1 m away
+    t3, _ = raised_ground_hits(origin, d, ground, limit)
+    assert np.isinf(t3[::2]).all() and np.array_equal(t3[1::2], t[1::2])
+
+
 def test_the_side_normal_is_the_slab_face():
     ground = RaisedGround(H, lambda x, y: np.asarray(x) >= 5.0, step=0.05)
     ray = np.array([[1.0, 0.3, -0.19]]) / np.linalg.norm([1, 0.3, -0.19])
@@ -88,7 +106,7 @@ def test_cast_over_a_ground_without_slabs_is_the_flat_cast():
     none = cast(dirs, (1, 500), rects, s2g, empty, 60.0, ground=nothing)
     assert torch.equal(flat.prim, none.prim) and (flat.prim == GROUND).sum() > 100
     ok = torch.isfinite(flat.t)
-    assert torch.allclose(flat.t[ok], none.t[ok], rtol=1e-6) and torch.equal(flat.normal, none.normal)
+    assert torch.allclose(flat.t[ok], none.t[ok], rtol=1e-6) and torch.equal(flat.normal[ok], none.normal[ok])
 
 
 def _cfg(height: float) -> SyntheticConfig:

@@ -121,9 +121,12 @@ class RaisedGround:
             raise ValueError(f"a raised ground needs height > 0, step > 0 and max_samples >= 1, got {self}")
 
 
-def raised_ground_hits(origin: np.ndarray, dirs: np.ndarray, ground: RaisedGround) -> tuple[np.ndarray, np.ndarray]:
+def raised_ground_hits(
+    origin: np.ndarray, dirs: np.ndarray, ground: RaisedGround, t_max: np.ndarray | float = np.inf
+) -> tuple[np.ndarray, np.ndarray]:
     """Distance ``t (N,)`` (inf: no hit) and normal ``(N, 3)`` of unit rays ``dirs (N, 3)`` from ``origin (3,)``
-    (global frame, float64) on a :class:`RaisedGround`.
+    (global frame, float64) on a :class:`RaisedGround`; rays that reach the slabs' height only beyond ``t_max``
+    (scalar or ``(N,)``: the range, or a nearer hit the caller has) are not traced (inf).
 
     A ray whose point at the slabs' height is raised hits a slab's top (normal +z). Otherwise it is sampled every
     ``step`` metres (horizontally) down to the plane; at the first raised sample it has entered a slab through its
@@ -138,15 +141,29 @@ def raised_ground_hits(origin: np.ndarray, dirs: np.ndarray, ground: RaisedGroun
     t_out = np.full(n, np.inf)
     normal = np.zeros((n, 3))
     normal[:, 2] = 1.0
-    idx = np.nonzero(dirs[:, 2] < -1e-9)[0]
-    if not len(idx):
-        return t_out, normal
+    down = dirs[:, 2] < -1e-9
+    t_top = np.where(down, (h - origin[2]) / np.where(down, dirs[:, 2], -1.0), np.inf)
+    idx = np.nonzero(down & (t_top < np.broadcast_to(t_max, (n,))))[0]
     d = dirs[idx]
-    t_top, t_base = (h - origin[2]) / d[:, 2], -origin[2] / d[:, 2]
-    horiz = np.hypot(d[:, 0], d[:, 1])
-    intervals = np.clip(np.ceil((t_base - t_top) * horiz / ground.step), 1, ground.max_samples).astype(np.int64)
+    t_top, t_base = t_top[idx], -origin[2] / d[:, 2]
+    intervals = np.clip(np.ceil((t_base - t_top) * np.hypot(d[:, 0], d[:, 1]) / ground.step), 1,
+                        ground.max_samples).astype(np.int64)
+    chunk = np.cumsum(intervals + 1) // _SAMPLES_PER_CHUNK  # bounded memory: about that many samples at a time
+    for c in np.unique(chunk):
+        rows = np.nonzero(chunk == c)[0]
+        t_out[idx[rows]], normal[idx[rows]] = _slab_hits(origin, d[rows], t_top[rows], t_base[rows], intervals[rows],
+                                                         ground)
+    return t_out, normal
+
+
+_SAMPLES_PER_CHUNK = 1 << 22
+
+
+def _slab_hits(origin, d, t_top, t_base, intervals, ground: RaisedGround) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`raised_ground_hits` of ``K`` downward rays ``d (K, 3)`` sampled ``intervals + 1`` times each from
+    ``t_top`` (the slabs' height) to ``t_base`` (the plane)."""
     count = intervals + 1  # samples k = 0 (the top plane) .. intervals (the base plane)
-    ray = np.repeat(np.arange(len(idx)), count)
+    ray = np.repeat(np.arange(len(d)), count)
     k = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)
     ts = t_top[ray] + (t_base - t_top)[ray] * (k / intervals[ray])
 
@@ -158,6 +175,8 @@ def raised_ground_hits(origin: np.ndarray, dirs: np.ndarray, ground: RaisedGroun
     first_ray, at = np.unique(ray[hit], return_index=True)  # the first raised sample of each ray that has one
     first_k = k[hit][at]
     t = t_base.copy()
+    normal = np.zeros((len(d), 3))
+    normal[:, 2] = 1.0
     t[first_ray[first_k == 0]] = t_top[first_ray[first_k == 0]]
     side = first_ray[first_k > 0]
     if len(side):
@@ -177,9 +196,8 @@ def raised_ground_hits(origin: np.ndarray, dirs: np.ndarray, ground: RaisedGroun
         flat = np.hypot(gx, gy) < 0.5
         g[flat] = -d[side][flat, :2]
         g /= np.linalg.norm(g, axis=1, keepdims=True).clip(min=1e-12)
-        normal[idx[side]] = np.concatenate([g, np.zeros((len(side), 1))], 1)
-    t_out[idx] = t
-    return t_out, normal
+        normal[side] = np.concatenate([g, np.zeros((len(side), 1))], 1)
+    return t, normal
 
 
 @dataclass(frozen=True)
@@ -344,7 +362,7 @@ def cast(
         t_g = torch.where(dz < -1e-9, -oz / dz.clamp(max=-1e-9), torch.full_like(dz, np.inf))
         n_g = torch.tensor([0.0, 0.0, 1.0]).expand(n, 3)
     else:
-        t64, n64 = raised_ground_hits(origin, dirs.numpy(), ground)
+        t64, n64 = raised_ground_hits(origin, dirs.numpy(), ground, np.minimum(t_best.numpy(), max_range))
         t_g, n_g = torch.from_numpy(t64.astype(np.float32)), torch.from_numpy(n64.astype(np.float32))
     g = t_g < t_best
     t_best = torch.where(g, t_g, t_best)
