@@ -95,8 +95,8 @@ class StaticStructure:
 class World:
     """Everything both sensors see in one scene.
 
-    ``walkway_height`` (m, default 0: one flat ground): the walkways are slabs that high above the road, and the
-    objects standing on one (their pose's ground cell) stand on its top.
+    ``walkway_height`` (m, default 0: one flat ground; ``SyntheticConfig`` checks its range): the walkways are slabs
+    that high above the road, and the objects standing on one (their pose's ground cell) stand on its top.
     """
 
     def __init__(
@@ -112,8 +112,6 @@ class World:
         bounds: tuple[float, float, float, float],
         walkway_height: float = 0.0,
     ):
-        if not 0.0 <= walkway_height < 1.0:
-            raise ValueError(f"walkway_height must be in [0, 1) m, got {walkway_height}")
         self.walkway_height = float(walkway_height)
         self.index = index
         self.location = location
