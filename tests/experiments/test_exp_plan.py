@@ -32,8 +32,8 @@ def test_smoke_plan_shares_runs_between_tables():
     assert sorted(plan.pretrain) == sorted(set(VARIANTS) - {"scratch", "camera_only"})
     # LiDAR detection: 10 variants + scratch at 100 %, + 2 at 20 %, + the paper-loss UniM2AE at 20 and 100 %; fusion
     # detection: scratch and UniM2AE with each fuser; segmentation: scratch, UniM2AE and the paper-loss UniM2AE with
-    # each of the three models
-    assert len(plan.finetune) == len(set(plan.finetune)) == 12 + 2 + 4 + 9
+    # each of the three models; the module ablation with the paper's loss: its three new variants at 20 %
+    assert len(plan.finetune) == len(set(plan.finetune)) == 12 + 2 + 4 + 9 + 3
     assert {j.fraction for j in plan.finetune} == {0.2, 1.0}
     new = [j for j in plan.finetune if j.task != "detection"]
     assert sorted((j.task, j.variant) for j in new) == sorted([

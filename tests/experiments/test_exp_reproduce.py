@@ -44,7 +44,7 @@ def test_smoke_reports_every_table_from_complete_rows(smoke):
         assert (smoke / png).stat().st_size > 5_000 and f"]({png})" in text
     with open(smoke / "results.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 27
+    assert len(rows) == 30
     by_task = {}
     for r in rows:
         by_task.setdefault(r["task"], []).append(r["variant"])
@@ -53,7 +53,8 @@ def test_smoke_reports_every_table_from_complete_rows(smoke):
             assert r[m] != "" and 0.0 <= float(r[m]) <= 100.0, (r["run"], m)
         assert int(r["finetune_steps"]) == 1
         assert int(r["pretrain_steps"]) == (0 if r["variant"] == "scratch" else 1)
-    assert len(by_task["detection"]) == 14  # 12 + the paper-loss UniM2AE (lidar_loss) at 20 and 100 %
+    # 12 + the paper-loss UniM2AE (lidar_loss) at 20 and 100 % + the module ablation's paper-loss variants at 20 %
+    assert len(by_task["detection"]) == 17
     for task, variants in (("detection_fusion", ["scratch", "unim2ae"]), ("detection_mmim", ["scratch", "unim2ae"]),
                            ("segmentation_camera", ["scratch", "unim2ae", "unim2ae_paper_loss"]),
                            ("segmentation_fusion", ["scratch", "unim2ae", "unim2ae_paper_loss"]),
@@ -61,9 +62,9 @@ def test_smoke_reports_every_table_from_complete_rows(smoke):
         assert sorted(by_task[task]) == variants, task
     # every row of the new tables has a number in each metric cell (none left as a dash)
     for t in (TABLES["detection_fusion"], TABLES["segmentation"], TABLES["lidar_loss"],
-              TABLES["lidar_loss_segmentation"]):
+              TABLES["lidar_loss_segmentation"], TABLES["module_ablation_paper_loss"]):
         section = text.split(f"### {t.title}")[1].split("Claims")[0]
-        for row in t.rows:
+        for row in t.runnable_rows:
             line = next(s for s in section.splitlines() if s.startswith(f"| {' | '.join(row.marks)} |"))
             assert "\u2014 /" not in line and line.rstrip().endswith("| 1 |"), line
     # the fusion detectors started from their stage-1 LiDAR detector and (UniM2AE) the export's camera encoder
@@ -103,7 +104,7 @@ def test_smoke_reports_every_table_from_complete_rows(smoke):
     # and every probed camera encoder (the random one, each pre-training with a camera) for the map on the ground
     cameras = {p.stem for p in (smoke / "probe" / "camera_map").glob("*.json")}
     assert cameras == {"scratch"} | {v.name for v in map(variant, {r["variant"] for r in rows}) if v.pretrained
-                                     and v.name != "lidar_only"}
+                                     and "model.modalities=lidar" not in v.overrides}
     for name in cameras:
         res = read_results(smoke / "probe" / "camera_map" / f"{name}.json")
         assert {(r.probe, r.seed, r.target) for r in res} == {("linear", 0, "camera_map"), ("conv", 0, "camera_map")}
@@ -118,7 +119,7 @@ def test_smoke_rerun_skips_every_finished_run(smoke):
     outcome = reproduce("smoke", smoke, log=lambda _: None)
     assert outcome.actions and {state for _, state in outcome.actions} == {"complete"}
     assert _metrics_files(smoke) == before  # no new step anywhere
-    assert len(outcome.rows) == 27 and outcome.commands == ()
+    assert len(outcome.rows) == 30 and outcome.commands == ()
 
 
 @pytest.mark.slow
@@ -197,7 +198,7 @@ def test_report_only_trains_nothing_and_lists_what_is_missing(smoke, tmp_path):
     outcome = reproduce("smoke", out, data=str(smoke / "data"), report_only=True, log=lambda _: None)
     assert _metrics_files(out) == before and not (out / job.rel_dir).exists()  # nothing trained
     assert (job.rel_dir, "new") in outcome.actions
-    assert len(outcome.rows) == 26  # every complete run is still reported
+    assert len(outcome.rows) == 29  # every complete run is still reported
     text = (out / "report.md").read_text()
     assert "Not complete yet" in text and f"# not complete: {job.rel_dir} (new)" in text
     assert "# not complete: probe/scratch.json (frozen probe)" in text

@@ -3,8 +3,9 @@
 Implemented: the LiDAR-only detection tables (task ``detection``: TransFusion-L-SST fine-tuned from each
 variant's LiDAR encoder), fusion detection (tasks ``detection_fusion`` / ``detection_mmim``: BEVFusion-SST with
 the conv or the MMIM fuser) and BEV map segmentation (``segmentation_camera`` / ``segmentation_fusion`` /
-``segmentation_mmim``), and two tables that are not the paper's: the LiDAR loss of the pre-training, the
-paper's against the official code's, judged by detection and by segmentation. The paper's module-ablation,
+``segmentation_mmim``), and three tables that are not the paper's: the LiDAR loss of the pre-training, the
+paper's against the official code's, judged by detection and by segmentation, and the module ablation with the
+paper's loss. The paper's module-ablation,
 masking-ratio and z-layer tables are fusion (C+L) detection results; here they are measured with the LiDAR-only
 detector (only the LiDAR encoder transfers, but each row is still its own pre-training), so only their
 directions compare.
@@ -17,10 +18,12 @@ Paper numbers are in percent (mAP, NDS, AP, TP errors, IoU x 100), as the paper 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 from unim2ae.data.segmentation.rasters import SEG_CLASSES
 from unim2ae.downstream.detection.classes import DETECTION_CLASSES
+from unim2ae.experiments.variants import VARIANTS
 
 CLASS_SHORT = ("Car", "Truck", "C.V.", "Bus", "Trailer", "Barrier", "Motor", "Bike", "Ped.", "T.C.")
 TP_METRICS = ("mATE", "mASE", "mAOE", "mAVE", "mAAE")
@@ -176,6 +179,30 @@ MODULE_ABLATION = Table(
         Claim("3-D volume > BEV interaction space (NDS)", "unim2ae", "cl_bev"),
         Claim("UniM2AE > scratch (NDS)", "unim2ae", "scratch"),
     ),
+)
+
+def _paper_loss_name(name: str) -> str:
+    """The paper-loss twin of a pre-training variant (scratch and camera-only, which has no LiDAR loss, stay)."""
+    return f"{name}_paper_loss" if f"{name}_paper_loss" in VARIANTS else name
+
+
+MODULE_ABLATION_PAPER_LOSS = Table(
+    name="module_ablation_paper_loss",
+    title="Input modality and interaction space of the pre-training, the paper's LiDAR loss, 20 % labels "
+          "(not a paper table)",
+    task="detection",
+    note="The module-ablation table with the paper's LiDAR loss (Chamfer + occupancy, no point-count term; fidelity "
+         "L10) in every pre-training, at the label fraction where the lidar_loss table measures the paper loss's "
+         "gain (20 %). The official loss collapses every variant's LiDAR features (docs/reproduce.md); this table "
+         "asks which module matters when the pre-training does not. No paper numbers: the paper's module ablation "
+         "is at 100 % labels with one loss (the module_ablation table).",
+    layout=MODULE_ABLATION.layout,
+    metrics=MODULE_ABLATION.metrics,
+    rows=tuple(dataclasses.replace(r, variant=_paper_loss_name(r.variant), fraction=0.2, paper={})
+               for r in MODULE_ABLATION.rows),
+    claims=tuple(dataclasses.replace(c, text=c.text.replace("(NDS)", f"({m})"), better=_paper_loss_name(c.better),
+                                     worse=_paper_loss_name(c.worse), metric=m, fraction=0.2)
+                 for c in MODULE_ABLATION.claims for m in ("NDS", "mAP")),
 )
 
 MASKING_RATIO = Table(
@@ -340,8 +367,9 @@ LIDAR_LOSS_SEGMENTATION = Table(
     ),
 )
 
-TABLES: dict[str, Table] = {t.name: t for t in (DETECTION, DATA_EFFICIENCY, MODULE_ABLATION, MASKING_RATIO, Z_LAYERS,
-                                                DETECTION_FUSION, SEGMENTATION, LIDAR_LOSS, LIDAR_LOSS_SEGMENTATION)}
+TABLES: dict[str, Table] = {t.name: t for t in (
+    DETECTION, DATA_EFFICIENCY, MODULE_ABLATION, MASKING_RATIO, Z_LAYERS, DETECTION_FUSION, SEGMENTATION, LIDAR_LOSS,
+    LIDAR_LOSS_SEGMENTATION, MODULE_ABLATION_PAPER_LOSS)}
 
 
 def table(name: str) -> Table:

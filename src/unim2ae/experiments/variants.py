@@ -27,11 +27,19 @@ class Variant:
     has_lidar: bool = True
 
 
+# the paper's LiDAR loss (Chamfer + occupancy); the official code adds a point-count term (fidelity L10)
+PAPER_LOSS = ("model.loss_weights.lidar_num_points=0",)
+
+
 def _mask(camera: float, lidar: float) -> tuple[str, ...]:
     return (f"model.camera.mask_ratio={camera}", f"model.lidar.mask_ratio={lidar}")
 
 
-VARIANTS: dict[str, Variant] = {v.name: v for v in (
+def _with_paper_loss(base: Variant) -> Variant:
+    return Variant(f"{base.name}_paper_loss", f"{base.label}, the paper's LiDAR loss", (*base.overrides, *PAPER_LOSS))
+
+
+_VARIANTS = (
     Variant("scratch", "Random (scratch)", pretrained=False),
     Variant("lidar_only", "LiDAR-only pre-training", ("model.modalities=lidar",)),
     Variant("camera_only", "camera-only pre-training", ("model.modalities=camera",), has_lidar=False),
@@ -39,15 +47,16 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
             ("model.fusion.volume_z=1", "model.fusion.camera_grid_scale=[2,2,1]")),
     Variant("cl_volume_no_mmim", "C+L, 3-D volume without MMIM", ("model.fusion.mmim=false",)),
     Variant("unim2ae", "UniM2AE (C+L, 3-D volume, MMIM; masks 75/70, 2 z layers)"),
-    # the paper's LiDAR loss (Chamfer + occupancy); the official code adds a point-count term (fidelity L10)
-    Variant("unim2ae_paper_loss", "UniM2AE with the paper's LiDAR loss (no point-count term)",
-            ("model.loss_weights.lidar_num_points=0",)),
+    Variant("unim2ae_paper_loss", "UniM2AE with the paper's LiDAR loss (no point-count term)", PAPER_LOSS),
     Variant("mask_60_60", "UniM2AE, masks C 60 % / L 60 %", _mask(0.6, 0.6)),
     Variant("mask_70_70", "UniM2AE, masks C 70 % / L 70 %", _mask(0.7, 0.7)),
     Variant("mask_80_80", "UniM2AE, masks C 80 % / L 80 %", _mask(0.8, 0.8)),
     Variant("z4", "UniM2AE, 4 z layers", ("model.fusion.volume_z=4",)),
     Variant("z8", "UniM2AE, 8 z layers", ("model.fusion.volume_z=8",)),
-)}
+)
+# + the module ablation's pre-trainings with the paper's loss (table module_ablation_paper_loss)
+VARIANTS: dict[str, Variant] = {v.name: v for v in (
+    *_VARIANTS, *(_with_paper_loss(v) for v in _VARIANTS if v.name in ("lidar_only", "cl_bev", "cl_volume_no_mmim")))}
 
 
 def variant(name: str) -> Variant:
