@@ -26,6 +26,24 @@ def test_every_table_row_names_a_variant_and_a_budget_fraction():
             assert {(better_task, c.better), (worse_task, c.worse)} <= rows, c.text
 
 
+def test_paper_loss_module_ablation_is_the_module_ablation_with_only_the_loss_changed():
+    from unim2ae.experiments.variants import PAPER_LOSS
+
+    base, twin = TABLES["module_ablation"], TABLES["module_ablation_paper_loss"]
+    assert len(base.rows) == len(twin.rows) and len(twin.claims) == 2 * len(base.claims)
+    for b, t in zip(base.rows, twin.rows):
+        assert (t.marks, t.fraction, t.not_applicable, t.paper) == (b.marks, 0.2, b.not_applicable, {})
+        vb, vt = VARIANTS[b.variant], VARIANTS[t.variant]
+        if not vb.pretrained or not vb.has_lidar:  # scratch and camera-only (no LiDAR loss) are the same row
+            assert t.variant == b.variant
+        else:  # the same switches + the paper's loss, nothing else
+            assert t.variant != b.variant and vt.overrides == (*vb.overrides, *PAPER_LOSS)
+    assert VARIANTS["unim2ae_paper_loss"].overrides == PAPER_LOSS
+    assert {c.metric for c in twin.claims} == {"NDS", "mAP"} and {c.fraction for c in twin.claims} == {0.2}
+    assert all(c.better.endswith("_paper_loss") and (c.worse == "scratch" or c.worse.endswith("_paper_loss"))
+               for c in twin.claims)
+
+
 def test_smoke_plan_shares_runs_between_tables():
     plan = make_plan(BUDGETS["smoke"], ALL_TABLES, seeds=1)
     # unim2ae is also the 75/70 masking row and the 2-z row; cl_bev is also the 1-z row; camera-only transfers nothing

@@ -5,10 +5,9 @@ variant's LiDAR encoder), fusion detection (tasks ``detection_fusion`` / ``detec
 the conv or the MMIM fuser) and BEV map segmentation (``segmentation_camera`` / ``segmentation_fusion`` /
 ``segmentation_mmim``), and three tables that are not the paper's: the LiDAR loss of the pre-training, the
 paper's against the official code's, judged by detection and by segmentation, and the module ablation with the
-paper's loss. The paper's module-ablation,
-masking-ratio and z-layer tables are fusion (C+L) detection results; here they are measured with the LiDAR-only
-detector (only the LiDAR encoder transfers, but each row is still its own pre-training), so only their
-directions compare.
+paper's loss. The paper's module-ablation, masking-ratio and z-layer tables are fusion (C+L) detection results;
+here they are measured with the LiDAR-only detector (only the LiDAR encoder transfers, but each row is still its
+own pre-training), so only their directions compare.
 
 A row's ``task`` (default: its table's) lets one table hold the paper's rows of several models (the MMIM row of
 the fusion tables is another detector than the conv rows); a claim names the task of each side the same way.
@@ -180,6 +179,7 @@ MODULE_ABLATION = Table(
         Claim("UniM2AE > scratch (NDS)", "unim2ae", "scratch"),
     ),
 )
+
 
 def _paper_loss_name(name: str) -> str:
     """The paper-loss twin of a pre-training variant (scratch and camera-only, which has no LiDAR loss, stay)."""
