@@ -40,6 +40,7 @@ def test_paper_loss_module_ablation_is_the_module_ablation_with_only_the_loss_ch
             assert t.variant != b.variant and vt.overrides == (*vb.overrides, *PAPER_LOSS)
     assert VARIANTS["unim2ae_paper_loss"].overrides == PAPER_LOSS
     assert {c.metric for c in twin.claims} == {"NDS", "mAP"} and {c.fraction for c in twin.claims} == {0.2}
+    assert len({c.text for c in twin.claims}) == len(twin.claims)  # each claim line names its metric
     assert all(c.better.endswith("_paper_loss") and (c.worse == "scratch" or c.worse.endswith("_paper_loss"))
                for c in twin.claims)
 

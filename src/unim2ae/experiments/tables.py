@@ -186,6 +186,7 @@ def _paper_loss_name(name: str) -> str:
     return f"{name}_paper_loss" if f"{name}_paper_loss" in VARIANTS else name
 
 
+_PAPER_LOSS_FRACTION = 0.2  # where the lidar_loss table measures the paper loss's gain
 MODULE_ABLATION_PAPER_LOSS = Table(
     name="module_ablation_paper_loss",
     title="Input modality and interaction space of the pre-training, the paper's LiDAR loss, 20 % labels "
@@ -198,10 +199,10 @@ MODULE_ABLATION_PAPER_LOSS = Table(
          "is at 100 % labels with one loss (the module_ablation table).",
     layout=MODULE_ABLATION.layout,
     metrics=MODULE_ABLATION.metrics,
-    rows=tuple(dataclasses.replace(r, variant=_paper_loss_name(r.variant), fraction=0.2, paper={})
+    rows=tuple(dataclasses.replace(r, variant=_paper_loss_name(r.variant), fraction=_PAPER_LOSS_FRACTION, paper={})
                for r in MODULE_ABLATION.rows),
     claims=tuple(dataclasses.replace(c, text=c.text.replace("(NDS)", f"({m})"), better=_paper_loss_name(c.better),
-                                     worse=_paper_loss_name(c.worse), metric=m, fraction=0.2)
+                                     worse=_paper_loss_name(c.worse), metric=m, fraction=_PAPER_LOSS_FRACTION)
                  for c in MODULE_ABLATION.claims for m in ("NDS", "mAP")),
 )
 
