@@ -45,14 +45,66 @@ def test_paper_loss_module_ablation_is_the_module_ablation_with_only_the_loss_ch
                for c in twin.claims)
 
 
+def test_lidar_width_table_gives_its_shape_to_pretraining_finetuning_and_probe(tmp_path):
+    from unim2ae.experiments.runner import FinetuneJob, Reproduction
+    from unim2ae.experiments.tasks import TASKS, Source, lidar_detector_overrides
+    from unim2ae.experiments.variants import LIDAR_WIDTH_64, random_twin
+
+    wide, scratch = VARIANTS["unim2ae_paper_loss_lidar64"], VARIANTS["scratch_lidar64"]
+    base = VARIANTS["unim2ae_paper_loss"]
+    # the same pre-training switches, only the model's shape changed
+    assert (wide.overrides, wide.model_overrides) == (base.overrides, LIDAR_WIDTH_64) and not base.model_overrides
+    assert not scratch.pretrained and scratch.model_overrides == LIDAR_WIDTH_64
+    assert [random_twin(v) for v in (wide, base, scratch)] == ["scratch_lidar64", "scratch", "scratch_lidar64"]
+    with pytest.raises(ValueError, match="no scratch variant"):
+        random_twin(dataclasses.replace(base, name="odd", model_overrides=("model.lidar.d_model=48",)))
+    # the LiDAR-only detector's BEV decoder follows the LiDAR width; the fusion detector's reads the fused channels
+    assert lidar_detector_overrides(LIDAR_WIDTH_64) == (*LIDAR_WIDTH_64, "model.bev.in_channels=64")
+    assert lidar_detector_overrides((*LIDAR_WIDTH_64, "model.bev.in_channels=7"))[-1] == "model.bev.in_channels=7"
+    assert lidar_detector_overrides(()) == ()
+    assert TASKS["detection_fusion"].model_overrides(LIDAR_WIDTH_64) == LIDAR_WIDTH_64
+    assert TASKS["segmentation_fusion"].model_overrides(LIDAR_WIDTH_64) == LIDAR_WIDTH_64
+
+    plan = make_plan(BUDGETS["cpu"], ["lidar_width"], seeds=3, pretrain_seeds=3)
+    assert plan.pretrain == ("unim2ae_paper_loss", "unim2ae_paper_loss_lidar64")
+    assert {(j.variant, j.fraction) for j in plan.finetune} == {
+        (v, 0.2) for v in ("scratch", "unim2ae_paper_loss", "scratch_lidar64", "unim2ae_paper_loss_lidar64")}
+    # a random encoder of each shape is probed, each pre-training compared with the one of its shape
+    assert [j.variant for j in plan.probe_jobs(BUDGETS["cpu"], 3)] == [
+        "scratch", "scratch_lidar64", "unim2ae_paper_loss", "unim2ae_paper_loss_lidar64"]
+
+    # the commands: the pre-training and the fine-tuning both get the shape (and only the wide variants do)
+    src = Source(str(tmp_path / "train"), "v1.0-mini")
+    rep = Reproduction(BUDGETS["cpu"], tmp_path, src, src, log=lambda _: None)
+    calls = []
+    rep._main = lambda argv, what: calls.append(argv)  # record, train nothing
+
+    def fake_train(kind, run, new, length, target):
+        calls.append([kind, *new])
+        rep.actions.append((str(run), "new"))
+        return "new"
+
+    rep._train = fake_train
+    rep.ensure_pretrain("unim2ae_paper_loss_lidar64")
+    rep.ensure_pretrain("unim2ae_paper_loss")
+    rep.ensure_finetune(FinetuneJob("detection", "scratch_lidar64", 0.2, 0))
+    rep.ensure_finetune(FinetuneJob("detection", "scratch", 0.2, 0))
+    shape = [f"--{o}" for o in LIDAR_WIDTH_64]
+    wide_pre, narrow_pre, wide_ft, narrow_ft = (c for c in calls if c[0] in ("pretrain", "finetune"))
+    assert set(shape) <= set(wide_pre) and "--model.bev.in_channels=64" not in wide_pre
+    assert set(shape) | {"--model.bev.in_channels=64"} <= set(wide_ft) and "--init" in wide_ft
+    assert not any(a.startswith("--model.lidar.d_model") or a.startswith("--model.bev") for a in narrow_pre + narrow_ft)
+
+
 def test_smoke_plan_shares_runs_between_tables():
     plan = make_plan(BUDGETS["smoke"], ALL_TABLES, seeds=1)
     # unim2ae is also the 75/70 masking row and the 2-z row; cl_bev is also the 1-z row; camera-only transfers nothing
-    assert sorted(plan.pretrain) == sorted(set(VARIANTS) - {"scratch", "camera_only"})
+    assert sorted(plan.pretrain) == sorted(set(VARIANTS) - {"scratch", "scratch_lidar64", "camera_only"})
     # LiDAR detection: 10 variants + scratch at 100 %, + 2 at 20 %, + the paper-loss UniM2AE at 20 and 100 %; fusion
     # detection: scratch and UniM2AE with each fuser; segmentation: scratch, UniM2AE and the paper-loss UniM2AE with
-    # each of the three models; the module ablation with the paper's loss: its three new variants at 20 %
-    assert len(plan.finetune) == len(set(plan.finetune)) == 12 + 2 + 4 + 9 + 3
+    # each of the three models; the module ablation with the paper's loss: its three new variants at 20 %; the
+    # LiDAR width: scratch and the paper-loss UniM2AE at width 64, 20 %
+    assert len(plan.finetune) == len(set(plan.finetune)) == 12 + 2 + 4 + 9 + 3 + 2
     assert {j.fraction for j in plan.finetune} == {0.2, 1.0}
     new = [j for j in plan.finetune if j.task != "detection"]
     assert sorted((j.task, j.variant) for j in new) == sorted([

@@ -16,6 +16,7 @@ from unim2ae.experiments.probe import read_results
 from unim2ae.experiments.runner import FinetuneJob, Reproduction, checkpoint_step, training_records
 from unim2ae.experiments.tables import TABLES
 from unim2ae.experiments.tasks import TASKS
+from unim2ae.experiments.variants import VARIANTS
 from unim2ae.experiments.world import sources
 
 
@@ -44,7 +45,7 @@ def test_smoke_reports_every_table_from_complete_rows(smoke):
         assert (smoke / png).stat().st_size > 5_000 and f"]({png})" in text
     with open(smoke / "results.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 30
+    assert len(rows) == 32
     by_task = {}
     for r in rows:
         by_task.setdefault(r["task"], []).append(r["variant"])
@@ -52,9 +53,10 @@ def test_smoke_reports_every_table_from_complete_rows(smoke):
         for m in TASKS[r["task"]].metrics:
             assert r[m] != "" and 0.0 <= float(r[m]) <= 100.0, (r["run"], m)
         assert int(r["finetune_steps"]) == 1
-        assert int(r["pretrain_steps"]) == (0 if r["variant"] == "scratch" else 1)
+        assert int(r["pretrain_steps"]) == (1 if VARIANTS[r["variant"]].pretrained else 0)
     # 12 + the paper-loss UniM2AE (lidar_loss) at 20 and 100 % + the module ablation's paper-loss variants at 20 %
-    assert len(by_task["detection"]) == 17
+    # + scratch and the paper-loss UniM2AE at LiDAR width 64 (lidar_width) at 20 %
+    assert len(by_task["detection"]) == 19
     for task, variants in (("detection_fusion", ["scratch", "unim2ae"]), ("detection_mmim", ["scratch", "unim2ae"]),
                            ("segmentation_camera", ["scratch", "unim2ae", "unim2ae_paper_loss"]),
                            ("segmentation_fusion", ["scratch", "unim2ae", "unim2ae_paper_loss"]),
@@ -62,7 +64,7 @@ def test_smoke_reports_every_table_from_complete_rows(smoke):
         assert sorted(by_task[task]) == variants, task
     # every row of the new tables has a number in each metric cell (none left as a dash)
     for t in (TABLES["detection_fusion"], TABLES["segmentation"], TABLES["lidar_loss"],
-              TABLES["lidar_loss_segmentation"], TABLES["module_ablation_paper_loss"]):
+              TABLES["lidar_loss_segmentation"], TABLES["module_ablation_paper_loss"], TABLES["lidar_width"]):
         section = text.split(f"### {t.title}")[1].split("Claims")[0]
         for row in t.runnable_rows:
             line = next(s for s in section.splitlines() if s.startswith(f"| {' | '.join(row.marks)} |"))
@@ -77,19 +79,24 @@ def test_smoke_reports_every_table_from_complete_rows(smoke):
     mmim = json.loads((smoke / "detection_mmim/unim2ae/f100/seed0/init.json").read_text())
     assert any(k.startswith("mmim.") for k in mmim["encoders"]["loaded"])
     assert set(json.loads((smoke / "detection_fusion/scratch/f100/seed0/init.json").read_text())) == {"stage1"}
+    # the wide export loads into the wide detector (an export of another shape would not)
+    wide = json.loads((smoke / "detection/unim2ae_paper_loss_lidar64/f020/seed0/init.json").read_text())
+    assert wide["encoders"]["loaded"] and all(k.startswith("lidar.") for k in wide["encoders"]["loaded"])
     seg = json.loads((smoke / "segmentation_camera/unim2ae/f100/seed0/init.json").read_text())
     assert seg["encoders"]["loaded"] and all(k.startswith("camera.") for k in seg["encoders"]["loaded"])
     # the claims are computed (one seed: never a verdict)
     assert "not enough seeds" in text and "holds," not in text
     # the frozen probe: the random encoder and every pre-training with a LiDAR encoder, both probe kinds
     assert "Frozen probe" in text and "> random encoder (linear probe, held-out IoU): not enough seeds" in text
+    assert "LiDAR width 64 > random encoder of its shape (conv probe, held-out IoU): not enough seeds" in text
     from unim2ae.experiments.probe import read_results
     from unim2ae.experiments.variants import variant
 
     probed = {p.stem for p in (smoke / "probe").glob("*.json")}
     assert "scratch" in probed and "camera_only" not in probed
-    assert probed == {"scratch"} | {v.name for v in map(variant, {r["variant"] for r in rows}) if v.pretrained
-                                     and v.has_lidar}
+    # a random encoder of each model shape (the LiDAR width table's is twice as wide)
+    assert probed == {"scratch", "scratch_lidar64"} | {v.name for v in map(variant, {r["variant"] for r in rows})
+                                                       if v.pretrained and v.has_lidar}
     for name in probed:
         res = read_results(smoke / "probe" / f"{name}.json")
         assert {(r.probe, r.seed) for r in res} == {("linear", 0), ("conv", 0)}
@@ -103,8 +110,8 @@ def test_smoke_reports_every_table_from_complete_rows(smoke):
     assert "### Frozen probe: BEV map layers" in text and "| drivable_area |" in text
     # and every probed camera encoder (the random one, each pre-training with a camera) for the map on the ground
     cameras = {p.stem for p in (smoke / "probe" / "camera_map").glob("*.json")}
-    assert cameras == {"scratch"} | {v.name for v in map(variant, {r["variant"] for r in rows}) if v.pretrained
-                                     and "model.modalities=lidar" not in v.overrides}
+    assert cameras == {"scratch", "scratch_lidar64"} | {v.name for v in map(variant, {r["variant"] for r in rows})
+                                                        if v.pretrained and "model.modalities=lidar" not in v.overrides}
     for name in cameras:
         res = read_results(smoke / "probe" / "camera_map" / f"{name}.json")
         assert {(r.probe, r.seed, r.target) for r in res} == {("linear", 0, "camera_map"), ("conv", 0, "camera_map")}
@@ -119,7 +126,7 @@ def test_smoke_rerun_skips_every_finished_run(smoke):
     outcome = reproduce("smoke", smoke, log=lambda _: None)
     assert outcome.actions and {state for _, state in outcome.actions} == {"complete"}
     assert _metrics_files(smoke) == before  # no new step anywhere
-    assert len(outcome.rows) == 30 and outcome.commands == ()
+    assert len(outcome.rows) == 32 and outcome.commands == ()
 
 
 @pytest.mark.slow
@@ -198,7 +205,7 @@ def test_report_only_trains_nothing_and_lists_what_is_missing(smoke, tmp_path):
     outcome = reproduce("smoke", out, data=str(smoke / "data"), report_only=True, log=lambda _: None)
     assert _metrics_files(out) == before and not (out / job.rel_dir).exists()  # nothing trained
     assert (job.rel_dir, "new") in outcome.actions
-    assert len(outcome.rows) == 29  # every complete run is still reported
+    assert len(outcome.rows) == 31  # every complete run is still reported
     text = (out / "report.md").read_text()
     assert "Not complete yet" in text and f"# not complete: {job.rel_dir} (new)" in text
     assert "# not complete: probe/scratch.json (frozen probe)" in text

@@ -125,7 +125,8 @@ class Budget:
 
 
 ALL_TABLES = ("detection", "data_efficiency", "module_ablation", "masking_ratio", "z_layers", "detection_fusion",
-              "segmentation", "lidar_loss", "lidar_loss_segmentation", "module_ablation_paper_loss")
+              "segmentation", "lidar_loss", "lidar_loss_segmentation", "module_ablation_paper_loss",
+              "lidar_width")
 
 SMOKE_WORLD = World(train_scenes=1, val_scenes=1, samples_per_scene=3, train_seed=14_001, val_seed=14_002)
 # 8 held-out scenes (64 keyframes): on 2 scenes the evaluation alone added noise (the seed spread of the scratch

@@ -12,7 +12,7 @@ from pathlib import Path
 from unim2ae.experiments.budgets import Budget
 from unim2ae.experiments.claims import judge, judge_differences
 from unim2ae.experiments.tables import Claim, Row, Table
-from unim2ae.experiments.variants import variant
+from unim2ae.experiments.variants import random_twin, variant
 
 ID_COLUMNS = ("run", "task", "variant", "fraction", "seed", "pretrain_seed", "pretrain_steps", "finetune_steps",
               "finetune_s", "final_loss")
@@ -189,13 +189,15 @@ def _render_probe_target(probes: Sequence, budget: Budget, target: str) -> str:
                 lines.append(f"| {variant(name).label} | {k} | "
                              + " | ".join("—" if math.isnan(v) else f"{v:.1f}" for v in cols) + " |")
     lines.append("")
-    for name in (n for n in names if n != "scratch" and "scratch" in names):
+    for name in (n for n in names if variant(n).pretrained and random_twin(variant(n)) in names):
+        rand_name = random_twin(variant(name))  # the random encoder of the same shape
         for k in PROBES:
             ours = {p.seed: p.val_iou for p in probes if p.variant == name and p.probe == k}
-            rand = {p.seed: p.val_iou for p in probes if p.variant == "scratch" and p.probe == k}
+            rand = {p.seed: p.val_iou for p in probes if p.variant == rand_name and p.probe == k}
             diffs = tuple(ours[s] - rand[s] for s in sorted(set(ours) & set(rand)))
             score = "IoU" if target == "objects" else "mIoU"
-            text = f"{variant(name).label} > random encoder ({k} probe, held-out {score})"
+            what = "random encoder" if rand_name == "scratch" else "random encoder of its shape"
+            text = f"{variant(name).label} > {what} ({k} probe, held-out {score})"
             lines.append(f"- {text}: {judge_differences(None, diffs, 'IoU').detail}")
     return "\n".join(lines)
 

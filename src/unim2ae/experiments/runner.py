@@ -28,8 +28,8 @@ from pathlib import Path
 
 from unim2ae.experiments.budgets import Budget
 from unim2ae.experiments.tables import TABLES, Table
-from unim2ae.experiments.tasks import TASKS, Segmentation, Source, variant_parts
-from unim2ae.experiments.variants import variant
+from unim2ae.experiments.tasks import TASKS, Segmentation, Source, lidar_detector_overrides, variant_parts
+from unim2ae.experiments.variants import random_twin, variant
 from unim2ae.train.checkpoint import latest_checkpoint
 from unim2ae.train.logging import read_metrics
 
@@ -112,15 +112,17 @@ class Plan:
 
     def probe_jobs(self, budget: Budget, seeds: int) -> tuple[ProbeJob, ...]:
         """The frozen probes of ``budget`` (none without its probe protocol, or when it writes commands): the
-        random encoder and each pre-training with a LiDAR encoder, predicting objects, and, when the plan has a
+        random encoder (one per model shape of the pre-trainings, :func:`.variants.random_twin`) and each
+        pre-training with a LiDAR encoder, predicting objects, and, when the plan has a
         segmentation run, the same encoders predicting the map layers and the random camera encoder and each
         pre-training with a camera encoder predicting them from the ground under each cell (``camera_map``)."""
         if budget.probe is None or not budget.in_process:
             return ()
-        lidar = ("scratch", *(v for v in self.pretrain if variant(v).has_lidar))
+        randoms = tuple(dict.fromkeys(("scratch", *(random_twin(variant(v)) for v in self.pretrain))))
+        lidar = (*randoms, *(v for v in self.pretrain if variant(v).has_lidar))
         if not any(isinstance(TASKS[j.task], Segmentation) for j in self.finetune):
             return tuple(ProbeJob(name, seeds) for name in lidar)
-        camera = ("scratch", *(v for v in self.pretrain if "camera" in variant_parts(variant(v))))
+        camera = (*randoms, *(v for v in self.pretrain if "camera" in variant_parts(variant(v))))
         return tuple(ProbeJob(name, seeds, target) for target, names in
                      (("objects", lidar), ("map", lidar), ("camera_map", camera)) for name in names)
 
@@ -131,6 +133,9 @@ def stage1_job(job: FinetuneJob) -> FinetuneJob | None:
     if not task.stage1_task:
         return None
     first = task.stage1_variant(variant(job.variant))
+    if variant(first).model_overrides != variant(job.variant).model_overrides:
+        raise ValueError(f"{job.rel_dir}: its stage-1 variant {first!r} has another model shape "
+                         f"({variant(first).model_overrides} vs {variant(job.variant).model_overrides})")
     return FinetuneJob(task.stage1_task, first, job.fraction, job.seed,
                        job.pretrain_seed if variant(first).pretrained else 0)
 
@@ -261,7 +266,7 @@ class Reproduction:
         new = ["--data", data.root, "--version", data.version, "--preset", b.base_preset,
                *(["--split", data.split] if data.split else []),
                *(["--batch-size", str(b.batch_size)] if b.batch_size else []),
-               *(f"--{o}" for o in (*b.pretrain_overrides, *v.overrides)),
+               *(f"--{o}" for o in (*b.pretrain_overrides, *v.overrides, *v.model_overrides)),
                *([f"--train.seed={pretrain_seed}"] if pretrain_seed else []), "--train.progress=false"]
         self._train("pretrain", run, new, self._length(b.pretrain_steps), b.pretrain_steps)
         state = self.actions[-1][1]
@@ -304,7 +309,9 @@ class Reproduction:
         new = task.finetune_args(train=self.train, preset=b.base_preset, init=init, fraction=job.fraction,
                                  seed=job.seed, gt_database=self.gt_database, **({"stage1": stage1} if stage1 else {}))
         new += [*(["--batch-size", str(b.batch_size)] if b.batch_size else []),
-                *(f"--{o}" for o in b.finetune_overrides if task.keeps_override(o)), "--train.progress=false"]
+                *(f"--{o}" for o in (*b.finetune_overrides, *task.model_overrides(v.model_overrides))
+                  if task.keeps_override(o)),
+                "--train.progress=false"]
         steps = b.finetune_steps_for(job.task)
         state = self._train("finetune", run, new, self._length(steps, b.finetune_epochs), steps)
         eval_dir = run / "eval"
@@ -356,7 +363,8 @@ class Reproduction:
             self.actions.append((str(path.relative_to(self.out)), "complete"))
             return found
         self.actions.append((str(path.relative_to(self.out)), "new"))
-        overrides = [f"--{o}" for o in b.finetune_overrides if o.startswith("model.")]
+        overrides = [f"--{o}" for o in (*b.finetune_overrides, *lidar_detector_overrides(v.model_overrides))
+                     if o.startswith("model.")]
         cfg = resolve(b.base_preset, DataSource(self.train.root, self.train.version, self.train.split),
                       modalities="lidar", overrides=overrides)
         val_source = DataSource(self.val.root, self.val.version, self.val.split)
@@ -387,7 +395,8 @@ class Reproduction:
         from unim2ae.train.run_config import DataSource, open_index, source_width
 
         task = TASKS["segmentation_camera"]
-        overrides = [f"--{o}" for o in self.budget.finetune_overrides
+        shape = task.model_overrides(variant(name).model_overrides)
+        overrides = [f"--{o}" for o in (*self.budget.finetune_overrides, *shape)
                      if o.startswith("model.") and task.keeps_override(o)]
         source = DataSource(self.train.root, self.train.version, self.train.split)
         cfg = resolve_segmentation(self.budget.base_preset, source, modalities="camera",

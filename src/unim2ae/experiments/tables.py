@@ -3,11 +3,11 @@
 Implemented: the LiDAR-only detection tables (task ``detection``: TransFusion-L-SST fine-tuned from each
 variant's LiDAR encoder), fusion detection (tasks ``detection_fusion`` / ``detection_mmim``: BEVFusion-SST with
 the conv or the MMIM fuser) and BEV map segmentation (``segmentation_camera`` / ``segmentation_fusion`` /
-``segmentation_mmim``), and three tables that are not the paper's: the LiDAR loss of the pre-training, the
-paper's against the official code's, judged by detection and by segmentation, and the module ablation with the
-paper's loss. The paper's module-ablation, masking-ratio and z-layer tables are fusion (C+L) detection results;
-here they are measured with the LiDAR-only detector (only the LiDAR encoder transfers, but each row is still its
-own pre-training), so only their directions compare.
+``segmentation_mmim``), and tables that are not the paper's: the LiDAR loss of the pre-training, the paper's
+against the official code's, judged by detection and by segmentation, the module ablation with the paper's loss,
+and the LiDAR encoder's width. The paper's module-ablation, masking-ratio and z-layer tables are fusion (C+L)
+detection results; here they are measured with the LiDAR-only detector (only the LiDAR encoder transfers, but each
+row is still its own pre-training), so only their directions compare.
 
 A row's ``task`` (default: its table's) lets one table hold the paper's rows of several models (the MMIM row of
 the fusion tables is another detector than the conv rows); a claim names the task of each side the same way.
@@ -368,9 +368,36 @@ LIDAR_LOSS_SEGMENTATION = Table(
     ),
 )
 
+# --------------------------------------------------------------------------- LiDAR width (not a paper table)
+_WIDTH_FRACTION = _PAPER_LOSS_FRACTION  # the paper loss's gain is measured at 20 % labels
+# (phrase, layout cell, scratch variant, pre-trained variant)
+_WIDTH_ROWS = (("the preset's width", "preset", "scratch", "unim2ae_paper_loss"),
+               ("width 64", "64", "scratch_lidar64", "unim2ae_paper_loss_lidar64"))
+LIDAR_WIDTH = Table(
+    name="lidar_width",
+    title="Width of the LiDAR encoder, judged by fine-tuning, 20 % labels (not a paper table)",
+    task="detection",
+    note="Is the model too small for pre-training to help? The scratch and the paper-loss UniM2AE rows of the "
+         "lidar_loss table at the preset's LiDAR width (32 for tiny / small, 128 for paper) and at width 64 (the "
+         "VFE's last layer and the SST tokens 64 wide, the feed-forward layer 128: twice the tiny and small "
+         "presets', half the paper preset's), given to the pre-training, the fine-tuning and the frozen probe "
+         "alike. The LiDAR-only detector, 20 % labels. No paper numbers.",
+    layout=("LiDAR width", "Initialization"),
+    metrics=("mAP", "NDS"),
+    rows=tuple(Row(f"{phrase}, {init}", v, fraction=_WIDTH_FRACTION, marks=(cell, init))
+               for phrase, cell, scratch, pre in _WIDTH_ROWS for init, v in (("Random", scratch), ("UniM2AE", pre))),
+    claims=(
+        *(Claim(f"paper-loss pre-training > scratch at {phrase} ({m})", pre, scratch, m, _WIDTH_FRACTION)
+          for phrase, _, scratch, pre in _WIDTH_ROWS for m in ("NDS", "mAP")),
+        *(Claim(f"width 64 > the preset's width, {init} (NDS)", wide, narrow, "NDS", _WIDTH_FRACTION)
+          for init, narrow, wide in zip(("scratch", "paper-loss pre-training"), _WIDTH_ROWS[0][2:],
+                                        _WIDTH_ROWS[1][2:])),
+    ),
+)
+
 TABLES: dict[str, Table] = {t.name: t for t in (
     DETECTION, DATA_EFFICIENCY, MODULE_ABLATION, MASKING_RATIO, Z_LAYERS, DETECTION_FUSION, SEGMENTATION, LIDAR_LOSS,
-    LIDAR_LOSS_SEGMENTATION, MODULE_ABLATION_PAPER_LOSS)}
+    LIDAR_LOSS_SEGMENTATION, MODULE_ABLATION_PAPER_LOSS, LIDAR_WIDTH)}
 
 
 def table(name: str) -> Table:

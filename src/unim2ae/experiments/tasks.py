@@ -24,7 +24,7 @@ from pathlib import Path
 from unim2ae.data.segmentation.rasters import SEG_CLASSES
 from unim2ae.downstream.detection.classes import DETECTION_CLASSES
 from unim2ae.experiments.tables import SEG_CLASS_METRICS, TP_METRICS
-from unim2ae.experiments.variants import Variant
+from unim2ae.experiments.variants import Variant, random_twin
 
 # devkit TP error -> the paper's column
 _TP_NAMES = dict(zip(("trans_err", "scale_err", "orient_err", "vel_err", "attr_err"), TP_METRICS))
@@ -56,6 +56,15 @@ def variant_parts(v: Variant) -> frozenset[str]:
     if "model.modalities=camera" in v.overrides:
         return frozenset({"camera"})
     return frozenset({"lidar", "camera"} | (set() if "model.fusion.mmim=false" in v.overrides else {"mmim"}))
+
+
+def lidar_detector_overrides(overrides: tuple[str, ...]) -> tuple[str, ...]:
+    """A variant's model-shape overrides (``Variant.model_overrides``) for the LiDAR-only detector, whose BEV decoder
+    reads the LiDAR encoder's tokens: a ``model.lidar.d_model=N`` adds ``model.bev.in_channels=N`` (unless given)."""
+    keys = {o.split("=", 1)[0] for o in overrides}
+    width = [o.split("=", 1)[1] for o in overrides if o.startswith("model.lidar.d_model=")]
+    return (*overrides, *([f"model.bev.in_channels={width[-1]}"] if width and "model.bev.in_channels" not in keys
+                          else []))
 
 
 def _init_args(init: str, stage1: str) -> list[str]:
@@ -98,12 +107,18 @@ class DetectionLidar:
         return bool(direct)
 
     def stage1_variant(self, v: Variant) -> str:
-        """The variant of the stage-1 run: ``v`` itself, or ``scratch`` when ``v`` has no LiDAR encoder."""
-        return v.name if "lidar" in variant_parts(v) else "scratch"
+        """The variant of the stage-1 run: ``v`` itself, or the scratch model of its shape when ``v`` has no LiDAR
+        encoder."""
+        return v.name if "lidar" in variant_parts(v) else random_twin(v)
 
     def keeps_override(self, override: str) -> bool:
         """Whether a budget's fine-tuning override (``a.b=value``) applies to this task's config."""
         return True
+
+    def model_overrides(self, overrides: tuple[str, ...]) -> tuple[str, ...]:
+        """A variant's model-shape overrides for this model (the fusion detectors' BEV decoder reads the fused
+        channels, the LiDAR-only one the LiDAR width: :func:`lidar_detector_overrides`)."""
+        return lidar_detector_overrides(overrides) if self.modalities == "lidar" else overrides
 
     def finetune_args(self, *, train: Source, preset: str, init: str, fraction: float, seed: int,
                       gt_database: str = "", stage1: str = "") -> list[str]:
@@ -171,6 +186,10 @@ class Segmentation:
     def keeps_override(self, override: str) -> bool:
         """The detection head's settings (``model.head.*``) have no place in a segmentation config."""
         return not override.startswith("model.head.")
+
+    def model_overrides(self, overrides: tuple[str, ...]) -> tuple[str, ...]:
+        """A variant's model-shape overrides, as they are (the segmenter reads the LiDAR width from its config)."""
+        return overrides
 
     def finetune_args(self, *, train: Source, preset: str, init: str, fraction: float, seed: int,
                       gt_database: str = "", stage1: str = "") -> list[str]:

@@ -7,6 +7,7 @@ the BEV variant is also the 1-z-layer row) share that run. ``scratch`` is no pre
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 
@@ -18,6 +19,10 @@ class Variant:
         overrides: dotted overrides of the pre-training preset (``model.modalities=lidar`` ...); ``()`` = the preset.
         pretrained: False only for ``scratch`` (the detector starts from its initialisation).
         has_lidar: whether the pre-training has a LiDAR encoder (the LiDAR detector transfers only that).
+        model_overrides: dotted overrides of the model's shape (``model.lidar.d_model=64`` ...), given to the
+            pre-training and to every fine-tuning and frozen probe of the variant alike: an export loads only into
+            a model of its own shape. A scratch variant with them is the random model of that shape
+            (:func:`random_twin`).
     """
 
     name: str
@@ -25,10 +30,15 @@ class Variant:
     overrides: tuple[str, ...] = ()
     pretrained: bool = True
     has_lidar: bool = True
+    model_overrides: tuple[str, ...] = ()
 
 
 # the paper's LiDAR loss (Chamfer + occupancy); the official code adds a point-count term (fidelity L10)
 PAPER_LOSS = ("model.loss_weights.lidar_num_points=0",)
+
+
+# twice the tiny / small presets' LiDAR width (32): the VFE's last layer, the SST tokens and its feed-forward layer
+LIDAR_WIDTH_64 = ("model.lidar.vfe_channels=[16,64]", "model.lidar.d_model=64", "model.lidar.ffn_dim=128")
 
 
 def _mask(camera: float, lidar: float) -> tuple[str, ...]:
@@ -37,6 +47,11 @@ def _mask(camera: float, lidar: float) -> tuple[str, ...]:
 
 def _with_paper_loss(base: Variant) -> Variant:
     return Variant(f"{base.name}_paper_loss", f"{base.label}, the paper's LiDAR loss", (*base.overrides, *PAPER_LOSS))
+
+
+def _lidar_width_64(base: Variant) -> Variant:
+    return dataclasses.replace(base, name=f"{base.name}_lidar64", label=f"{base.label}, LiDAR width 64",
+                               model_overrides=(*base.model_overrides, *LIDAR_WIDTH_64))
 
 
 _VARIANTS = (
@@ -54,9 +69,11 @@ _VARIANTS = (
     Variant("z4", "UniM2AE, 4 z layers", ("model.fusion.volume_z=4",)),
     Variant("z8", "UniM2AE, 8 z layers", ("model.fusion.volume_z=8",)),
 )
-# + the module ablation's pre-trainings with the paper's loss (table module_ablation_paper_loss)
+# + the module ablation's pre-trainings with the paper's loss (table module_ablation_paper_loss) and the scratch
+# and paper-loss UniM2AE models at twice the LiDAR width (table lidar_width)
 VARIANTS: dict[str, Variant] = {v.name: v for v in (
-    *_VARIANTS, *(_with_paper_loss(v) for v in _VARIANTS if v.name in ("lidar_only", "cl_bev", "cl_volume_no_mmim")))}
+    *_VARIANTS, *(_with_paper_loss(v) for v in _VARIANTS if v.name in ("lidar_only", "cl_bev", "cl_volume_no_mmim")),
+    *(_lidar_width_64(v) for v in _VARIANTS if v.name in ("scratch", "unim2ae_paper_loss")))}
 
 
 def variant(name: str) -> Variant:
@@ -64,3 +81,12 @@ def variant(name: str) -> Variant:
     if name not in VARIANTS:
         raise ValueError(f"unknown pre-training variant {name!r}; known: {', '.join(VARIANTS)}")
     return VARIANTS[name]
+
+
+def random_twin(v: Variant) -> str:
+    """The scratch variant of ``v``'s model shape (``v`` itself when it is one): the random model a pre-training of
+    that shape is compared with; a ``ValueError`` when no such variant exists."""
+    for other in VARIANTS.values():
+        if not other.pretrained and other.model_overrides == v.model_overrides:
+            return other.name
+    raise ValueError(f"variant {v.name!r}: no scratch variant has its model overrides {v.model_overrides}")
