@@ -45,7 +45,7 @@ def test_paper_loss_module_ablation_is_the_module_ablation_with_only_the_loss_ch
                for c in twin.claims)
 
 
-def test_lidar_width_table_gives_its_shape_to_pretraining_finetuning_and_probe(tmp_path):
+def test_lidar_width_table_gives_its_shape_to_pretraining_finetuning_and_probe(tmp_path, monkeypatch):
     from unim2ae.experiments.runner import FinetuneJob, Reproduction
     from unim2ae.experiments.tasks import TASKS, Source, lidar_detector_overrides
     from unim2ae.experiments.variants import LIDAR_WIDTH_64, random_twin
@@ -64,6 +64,16 @@ def test_lidar_width_table_gives_its_shape_to_pretraining_finetuning_and_probe(t
     assert lidar_detector_overrides(()) == ()
     assert TASKS["detection_fusion"].model_overrides(LIDAR_WIDTH_64) == LIDAR_WIDTH_64
     assert TASKS["segmentation_fusion"].model_overrides(LIDAR_WIDTH_64) == LIDAR_WIDTH_64
+
+    # two-stage fusion detection starts from the LiDAR detector of the same shape; a camera-only pre-training of a
+    # shape without a scratch model has no stage 1 to start from
+    from unim2ae.experiments.runner import stage1_job
+
+    assert stage1_job(FinetuneJob("detection_fusion", wide.name, 1.0, 0)).variant == wide.name
+    odd = dataclasses.replace(VARIANTS["camera_only"], name="camera_odd", model_overrides=("model.lidar.d_model=48",))
+    monkeypatch.setitem(VARIANTS, odd.name, odd)
+    with pytest.raises(ValueError, match="no scratch variant"):
+        stage1_job(FinetuneJob("detection_fusion", odd.name, 1.0, 0))
 
     plan = make_plan(BUDGETS["cpu"], ["lidar_width"], seeds=3, pretrain_seeds=3)
     assert plan.pretrain == ("unim2ae_paper_loss", "unim2ae_paper_loss_lidar64")

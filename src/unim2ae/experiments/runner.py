@@ -133,9 +133,6 @@ def stage1_job(job: FinetuneJob) -> FinetuneJob | None:
     if not task.stage1_task:
         return None
     first = task.stage1_variant(variant(job.variant))
-    if variant(first).model_overrides != variant(job.variant).model_overrides:
-        raise ValueError(f"{job.rel_dir}: its stage-1 variant {first!r} has another model shape "
-                         f"({variant(first).model_overrides} vs {variant(job.variant).model_overrides})")
     return FinetuneJob(task.stage1_task, first, job.fraction, job.seed,
                        job.pretrain_seed if variant(first).pretrained else 0)
 
