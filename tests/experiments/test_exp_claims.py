@@ -116,3 +116,18 @@ def test_camera_map_probe_has_its_own_section_naming_the_camera_encoder():
     # the pre-trained encoder is 2 below the random one for every seed: reversed, in the camera section too
     claim = "> random encoder (conv probe, held-out mIoU): does not hold at this scale (reversed), -2.0 ± 0.0 IoU"
     assert claim + " over 3 seeds" in camera
+
+
+def test_probe_of_a_wider_encoder_is_judged_against_the_random_encoder_of_its_width():
+    from unim2ae.experiments.budgets import BUDGETS
+    from unim2ae.experiments.probe import ProbeResult
+    from unim2ae.experiments.report import render_probes
+
+    iou = {"scratch": 10.0, "scratch_lidar64": 20.0, "unim2ae_paper_loss": 11.0, "unim2ae_paper_loss_lidar64": 22.0}
+    probes = [ProbeResult(n, k, s, v + s, v, 4.0) for n, v in iou.items() for k in ("linear", "conv") for s in range(3)]
+    text = render_probes(probes, BUDGETS["cpu"])
+    # +2 over the wide random encoder (not +12 over the narrow one), +1 for the preset's width over its own
+    assert ("LiDAR width 64 > random encoder of its shape (conv probe, held-out IoU): holds, +2.0 ± 0.0 IoU over 3 "
+            "seeds") in text
+    assert "(no point-count term) > random encoder (conv probe, held-out IoU): holds, +1.0 ± 0.0 IoU" in text
+    assert "+12.0" not in text and sum("> random encoder" in line for line in text.splitlines()) == 4
