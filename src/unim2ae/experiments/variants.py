@@ -17,7 +17,7 @@ class Variant:
         name: run-directory name and the ``variant`` column of ``results.csv``.
         label: how the report names it.
         overrides: dotted overrides of the pre-training preset (``model.modalities=lidar`` ...); ``()`` = the preset.
-        pretrained: False only for ``scratch`` (the detector starts from its initialisation).
+        pretrained: False only for the scratch variants (the detector starts from its initialisation).
         has_lidar: whether the pre-training has a LiDAR encoder (the LiDAR detector transfers only that).
         model_overrides: dotted overrides of the model's shape (``model.lidar.d_model=64`` ...), given to the
             pre-training and to every fine-tuning and frozen probe of the variant alike: an export loads only into
